@@ -67,7 +67,7 @@ def bench_linearize(env_id: str, T: int, reps: int, threads: int) -> dict[str, f
 
 
 def bench_ilqg_iteration(
-    T: int, threads: int, iterations: int, init: Path | None, from_last: bool
+    T: int, threads: int, iterations: int, init: Path | None, from_last: bool, batch: int
 ) -> dict[str, float]:
     """Time the iterations of one iLQG solve: expansion (FD), backward pass and batched line search.
 
@@ -86,7 +86,7 @@ def bench_ilqg_iteration(
     if init is not None and init.exists():
         saved = np.load(init)
         x0, U = saved["x0"], saved["U"][:T]
-    solver = ILQG(dyn, cost, line_search_from_last=from_last)
+    solver = ILQG(dyn, cost, line_search_from_last=from_last, line_search_batch=batch)
     solver.solve(x0, U, max_iter=1, compute_controller=False)  # one-off allocations
     res = solver.solve(x0, U, max_iter=iterations, compute_controller=False)
     n_it = len(res.iterations)
@@ -116,6 +116,7 @@ def main() -> None:
     parser.add_argument("--envs", nargs="+", default=["Hopper-v5", "Walker2d-v5", "Humanoid-v5"])
     parser.add_argument("--skip-ilqg", action="store_true")
     parser.add_argument("--ilqg-iterations", type=int, default=8)
+    parser.add_argument("--line-search-batch", type=int, default=4)
     parser.add_argument(
         "--ilqg-init", type=Path, default=Path("runs/plan_locomotion/Walker2d-v5.npz"),
         help="saved x0/U to start the iLQG timing from (zero controls if missing)",
@@ -136,7 +137,9 @@ def main() -> None:
         # Early iterations (from zero controls) accept a large step in the first candidate batch; near
         # convergence (from a refined walking plan) line searches fail more and roll out all 11 alphas.
         for init, from_last in ((None, False), (args.ilqg_init, False), (None, True), (args.ilqg_init, True)):
-            row = bench_ilqg_iteration(args.T, args.threads, args.ilqg_iterations, init, from_last)
+            row = bench_ilqg_iteration(
+                args.T, args.threads, args.ilqg_iterations, init, from_last, args.line_search_batch
+            )
             results["ilqg"].append(row)  # type: ignore[union-attr]
             print(
                 f"iLQG on {row['env']} T={row['T']} from {row['start']} ({row['line_search']}): "

@@ -174,6 +174,23 @@ def test_rollout_feedback_matches_manual_loop_and_records_commands() -> None:
         np.testing.assert_allclose(X[:, t + 1], x)
 
 
+def test_rollout_feedback_per_trajectory_policies_step_in_lockstep() -> None:
+    rng = np.random.default_rng(5)
+    dyn = PendulumDynamics()
+    policies = [_AffinePolicy(rng.standard_normal((1, 2)), rng.standard_normal((6, 1)), scale=0.2) for _ in range(3)]
+    x0 = rng.standard_normal((3, 2))
+    noise = rng.standard_normal((3, 6, 1))
+    X, U = dyn.rollout_feedback(x0, policies, noise)
+    for i, p in enumerate(policies):
+        Xi, Ui = dyn.rollout_feedback(x0[i], p, noise[i])
+        np.testing.assert_allclose(X[i], Xi, rtol=0, atol=1e-14)
+        np.testing.assert_allclose(U[i], Ui, rtol=0, atol=1e-14)
+    with pytest.raises(ValueError, match="empty"):
+        dyn.rollout_feedback(x0, [])
+    with pytest.raises(ValueError, match="horizon"):
+        dyn.rollout_feedback(x0[:2], [policies[0], _AffinePolicy(np.zeros((1, 2)), np.zeros((2, 1)))])
+
+
 def test_rollout_feedback_noise_carries_the_batch() -> None:
     dyn = PendulumDynamics()
     policy = _AffinePolicy(np.zeros((1, 2)), np.zeros((3, 1)))

@@ -73,6 +73,39 @@ def test_rollout_feedback_matches_env(hopper):
     np.testing.assert_array_equal(Xb, np.broadcast_to(X, (5,) + X.shape))
 
 
+@pytest.mark.parametrize("n", [1, 2, 3, 5])
+def test_rollout_feedback_per_trajectory_policies_equal_single_rollouts(hopper, n):
+    """Worker threads run blocks of rows over the whole horizon; every row must equal its own rollout."""
+    _, X, U, _ = _env_trajectory("Hopper-v5", T=30, seed=4)
+    rng = np.random.default_rng(n)
+    gains = rng.normal(scale=0.05, size=(n, hopper.nu, hopper.nx))
+
+    class Gain:
+        horizon = len(U)
+
+        def __init__(self, G):
+            self.G = G
+
+        def act(self, t, x, noise=None):
+            return U[t] + (x - X[t]) @ self.G.T + (0.0 if noise is None else 0.1 * noise)
+
+    x0s = X[0] + rng.normal(scale=0.01, size=(n, hopper.nx))
+    noise = rng.normal(size=(n, len(U), hopper.nu))
+    Xp, Up = hopper.rollout_feedback(x0s, [Gain(G) for G in gains], noise)
+    for i in range(n):
+        Xi, Ui = hopper.rollout_feedback(x0s[i], Gain(gains[i]), noise[i])
+        np.testing.assert_array_equal(Xp[i], Xi)
+        np.testing.assert_array_equal(Up[i], Ui)
+    # One shared row-independent policy over the batch: blocks of rows give the same as one by one (up to
+    # BLAS rounding: the policy's matmul over 2 rows and over 1 row may round differently).
+    Xs, _ = hopper.rollout_feedback(x0s, Gain(gains[0]), noise)
+    for i in range(n):
+        Xi = hopper.rollout_feedback(x0s[i], Gain(gains[0]), noise[i])[0]
+        np.testing.assert_allclose(Xs[i], Xi, rtol=0, atol=1e-10)
+    with pytest.raises(ValueError, match="one policy per trajectory"):
+        hopper.rollout_feedback(x0s[0], [Gain(G) for G in gains])
+
+
 def _naive_jacobians(dyn: MujocoDynamics, x, u, w, eps, centered):
     """One perturbation at a time through MuJoCo's own mj_integratePos / mj_differentiatePos."""
     m = dyn.model

@@ -8,6 +8,7 @@ Jacobians and every derivative the optimizers use live in the tangent space of s
 
 from __future__ import annotations
 
+from collections.abc import Sequence
 from typing import Protocol, runtime_checkable
 
 import numpy as np
@@ -66,15 +67,17 @@ class Dynamics(Protocol):
         ...
 
     def rollout_feedback(
-        self, x0: Array, policy: FeedbackPolicy, noise: Array | None = None
+        self, x0: Array, policy: FeedbackPolicy | Sequence[FeedbackPolicy], noise: Array | None = None
     ) -> tuple[Array, Array]:
         """Closed-loop rollout of a feedback policy, batched over the leading dims of ``x0``.
 
-        For ``t`` in ``range(policy.horizon)`` the policy is called once for the whole batch,
-        ``u_t = policy.act(t, X_t, noise_t)``, and the system steps with ``u_t``.
+        For ``t`` in ``range(policy.horizon)`` the policy is called for the batch (or for blocks of its
+        rows, see :class:`FeedbackPolicy`), ``u_t = policy.act(t, X_t, noise_t)``, and the system steps
+        with ``u_t``.
 
         :param x0: initial states ``[..., nx]``.
-        :param policy: the :class:`FeedbackPolicy` to run.
+        :param policy: the :class:`FeedbackPolicy` to run, or one policy per trajectory of a flat batch
+            ``x0[N, nx]`` (e.g. one line-search candidate each).
         :param noise: standard-normal action noise ``[..., T, nu]`` handed to the policy (``noise[..., t, :]``
             at step ``t``), or ``None``.
         :return: states ``X[..., T + 1, nx]`` and the commanded controls ``U[..., T, nu]``.
@@ -84,7 +87,13 @@ class Dynamics(Protocol):
 
 @runtime_checkable
 class FeedbackPolicy(Protocol):
-    """A time-indexed feedback policy ``u_t = pi_t(x_t, noise_t)`` over a fixed number of steps."""
+    """A time-indexed feedback policy ``u_t = pi_t(x_t, noise_t)`` over a fixed number of steps.
+
+    Batch rows are independent: the action of row ``i`` depends only on ``t``, ``x[i]`` and ``noise[i]``.
+    Multithreaded dynamics rely on this and call :meth:`act` on blocks of rows, from several threads at
+    once (on disjoint rows). A policy that acts on one state at a time (e.g. MPC) is only ever given a
+    batch of one.
+    """
 
     @property
     def horizon(self) -> int:
@@ -100,6 +109,30 @@ class FeedbackPolicy(Protocol):
         :return: controls ``[..., nu]``.
         """
         ...
+
+
+def as_policy_list(policy: FeedbackPolicy | Sequence[FeedbackPolicy], x0: Array) -> tuple[list[FeedbackPolicy], bool]:
+    """Normalize the ``policy`` argument of ``rollout_feedback``.
+
+    :param policy: one policy for the whole batch, or a sequence of policies, one per trajectory.
+    :param x0: the initial states ``[..., nx]`` it will run from.
+    :return: ``(policies, per_trajectory)``: ``[policy], False`` or the list of per-trajectory policies and
+        ``True``.
+    :raises ValueError: if a sequence is empty, does not match a flat batch ``x0[N, nx]``, or mixes
+        horizons.
+    """
+    if isinstance(policy, FeedbackPolicy):
+        return [policy], False
+    policies = list(policy)
+    if not policies:
+        raise ValueError("rollout_feedback got an empty sequence of policies")
+    if x0.ndim != 2 or x0.shape[0] != len(policies):
+        raise ValueError(
+            f"one policy per trajectory needs x0 of shape [N={len(policies)}, nx], got {x0.shape}"
+        )
+    if len({int(p.horizon) for p in policies}) != 1:
+        raise ValueError("per-trajectory policies must share one horizon")
+    return policies, True
 
 
 class _HasStep(Protocol):
@@ -173,17 +206,23 @@ class StepRolloutMixin:
         return np.stack(X, axis=-2)
 
     def rollout_feedback(
-        self: _HasStep, x0: Array, policy: FeedbackPolicy, noise: Array | None = None
+        self: _HasStep, x0: Array, policy: FeedbackPolicy | Sequence[FeedbackPolicy], noise: Array | None = None
     ) -> tuple[Array, Array]:
         """Closed-loop rollout of ``policy`` (see :meth:`Dynamics.rollout_feedback`).
 
         :param x0: initial states ``[..., nx]``.
-        :param policy: the policy; ``act(t, X_t, noise_t)`` is called once per step for the whole batch.
+        :param policy: the policy, whose ``act(t, X_t, noise_t)`` is called once per step for the whole
+            batch; or one policy per trajectory of a flat batch ``x0[N, nx]``.
         :param noise: standard-normal noise ``[..., T, nu]`` for the policy, or ``None``.
         :return: states ``[..., T + 1, nx]`` and commanded controls ``[..., T, nu]``.
-        :raises ValueError: if ``noise`` does not have ``policy.horizon`` steps of size ``nu``.
+        :raises ValueError: if ``noise`` does not have ``policy.horizon`` steps of size ``nu``, or the
+            policies do not match the batch.
         """
         x0 = np.asarray(x0, dtype=np.float64)
+        policies, per_trajectory = as_policy_list(policy, x0)
+        if per_trajectory:
+            return StepRolloutMixin._rollout_per_trajectory(self, x0, policies, noise)
+        policy = policies[0]
         T = int(policy.horizon)
         batch = x0.shape[:-1]
         if noise is not None:
@@ -203,3 +242,23 @@ class StepRolloutMixin:
             U.append(u)
         U_arr = np.stack(U, axis=-2) if U else np.zeros(batch + (0, self.nu))
         return np.stack(X, axis=-2), U_arr
+
+    def _rollout_per_trajectory(
+        self: _HasStep, x0: Array, policies: list[FeedbackPolicy], noise: Array | None
+    ) -> tuple[Array, Array]:
+        """Rollouts of ``x0[N, nx]`` with one policy per row, stepped in lockstep as one batch."""
+        n = len(policies)
+        T = int(policies[0].horizon)
+        if noise is not None:
+            noise = np.asarray(noise, dtype=np.float64)
+            if noise.shape[-2:] != (T, self.nu) or noise.ndim not in (2, 3):
+                raise ValueError(f"noise must have shape [N, T={T}, nu={self.nu}] or [T, nu], got {noise.shape}")
+            noise = np.broadcast_to(noise, (n, T, self.nu))
+        X = np.empty((n, T + 1, x0.shape[-1]))
+        U = np.empty((n, T, self.nu))
+        X[:, 0] = x0
+        for t in range(T):
+            for i, p in enumerate(policies):
+                U[i, t] = p.act(t, X[i, t], None if noise is None else noise[i, t])
+            X[:, t + 1] = self.step_at(t, X[:, t], U[:, t])
+        return X, U

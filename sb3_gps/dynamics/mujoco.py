@@ -20,7 +20,7 @@ from __future__ import annotations
 
 import logging
 import os
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from typing import TYPE_CHECKING, Any
 
@@ -29,6 +29,7 @@ import mujoco
 import numpy as np
 from mujoco import rollout as mj_rollout
 
+from sb3_gps.dynamics.base import as_policy_list
 from sb3_gps.dynamics.tangent import Array, JointLayout
 
 if TYPE_CHECKING:
@@ -40,6 +41,17 @@ _FULLPHYSICS = int(mujoco.mjtState.mjSTATE_FULLPHYSICS.value)
 _TIME = int(mujoco.mjtState.mjSTATE_TIME.value)
 _QPOS = int(mujoco.mjtState.mjSTATE_QPOS.value)
 _QVEL = int(mujoco.mjtState.mjSTATE_QVEL.value)
+_ACT = int(mujoco.mjtState.mjSTATE_ACT.value)
+# What one env step reads from and writes to MjData (besides constants): in mjtState bit order, the
+# vector is [time, qpos, qvel, act, qacc_warmstart, ctrl].
+_STEP_STATE = (
+    _TIME
+    | _QPOS
+    | _QVEL
+    | _ACT
+    | int(mujoco.mjtState.mjSTATE_WARMSTART.value)
+    | int(mujoco.mjtState.mjSTATE_CTRL.value)
+)
 # Simulations start at this time: MuJoCo resets a diverged simulation (time back to 0) and carries on,
 # so a final time below the origin reveals the reset. The stock envs' dynamics do not depend on time.
 _TIME_ORIGIN = 1.0
@@ -77,6 +89,12 @@ class MujocoDynamics:
         self.frame_skip = int(getattr(unwrapped, "frame_skip", 1))
         self.dt = float(model.opt.timestep) * self.frame_skip
         self.layout = JointLayout.from_model(model)
+        # Hinge and slide joints only, with qpos and dofs in the same order: x ⊖ x_ref is a subtraction.
+        self._euclidean = bool(
+            not self.layout.has_quaternions
+            and self.layout.nq == self.layout.nv
+            and np.array_equal(self.layout.scalar_qpos, self.layout.scalar_dof)
+        )
         self.nq, self.nv, self.na = int(model.nq), int(model.nv), int(model.na)
         self._nu = int(model.nu)
         self.n_threads = int(n_threads or os.cpu_count() or 1)
@@ -102,6 +120,10 @@ class MujocoDynamics:
         # Separate data for per-step stepping, so a feedback policy that itself linearizes (MPC) can run
         # inside a closed-loop rollout.
         self._step_datas = [mujoco.MjData(model) for _ in range(self.n_threads)]
+        # One mj_setState / mj_getState buffer per worker: a few C calls per step instead of a dozen
+        # attribute accesses, which matters in closed-loop rollouts where Python runs every step.
+        self._step_size = int(mujoco.mj_stateSize(model, _STEP_STATE))
+        self._step_bufs = [np.zeros(self._step_size) for _ in range(self.n_threads)]
         self._pool = ThreadPoolExecutor(max_workers=self.n_threads - 1) if self.n_threads > 1 else None
         self._scratch: dict[tuple[int, int], Array] = {}
         self._model_list: list[mujoco.MjModel] = []
@@ -170,6 +192,8 @@ class MujocoDynamics:
         :param x_ref: reference states ``[..., nx]``.
         :param x: states ``[..., nx]``.
         """
+        if self._euclidean:
+            return np.asarray(x, dtype=np.float64) - np.asarray(x_ref, dtype=np.float64)
         q0, v0, a0 = self.split(np.asarray(x_ref, dtype=np.float64))
         q1, v1, a1 = self.split(np.asarray(x, dtype=np.float64))
         return np.concatenate([self.layout.difference(q0, q1), v1 - v0, a1 - a0], axis=-1)
@@ -236,33 +260,34 @@ class MujocoDynamics:
     def _step_items(
         self, x: Array, u: Array, warmstart: Array, out_x: Array, out_w: Array, worker: int, items: range
     ) -> None:
-        """Step items ``items`` of a flat batch on worker ``worker``'s private MjData."""
+        """Step items ``items`` of a flat batch on worker ``worker``'s private MjData.
+
+        ``out_w`` may be ``warmstart`` itself (each item's warmstart is read before it is overwritten).
+        """
         d = self._step_datas[worker]
         m = self.model
-        nq, nv = self.nq, self.nv
+        buf = self._step_bufs[worker]
+        nx, nv = self.nx, self.nv
+        x_at, w_at, u_at = 1, 1 + nx, 1 + nx + nv
         for i in items:
-            d.time = _TIME_ORIGIN
-            d.qpos[:] = x[i, :nq]
-            d.qvel[:] = x[i, nq : nq + nv]
-            if self.na:
-                d.act[:] = x[i, nq + nv :]
-            d.qacc_warmstart[:] = warmstart[i]
-            d.ctrl[:] = u[i]
+            buf[0] = _TIME_ORIGIN
+            buf[x_at:w_at] = x[i]
+            buf[w_at:u_at] = warmstart[i]
+            buf[u_at:] = u[i]
+            mujoco.mj_setState(m, d, buf, _STEP_STATE)
             mujoco.mj_step(m, d, nstep=self.frame_skip)
             # MuJoCo resets diverged simulations to qpos0 and carries on; the reset shows as lost time.
             if d.time < _TIME_ORIGIN:
                 out_x[i] = np.nan
                 out_w[i] = 0.0
                 continue
-            out_x[i, :nq] = d.qpos
-            out_x[i, nq : nq + nv] = d.qvel
-            if self.na:
-                out_x[i, nq + nv :] = d.act
-            out_w[i] = d.qacc_warmstart
+            mujoco.mj_getState(m, d, buf, _STEP_STATE)
+            out_x[i] = buf[x_at:w_at]
+            out_w[i] = buf[w_at:u_at]
 
-    def _parallel(self, n: int, work: Callable[[int, range], None]) -> None:
+    def _parallel(self, n: int, work: Callable[[int, range], None], min_per_thread: int = 2) -> None:
         # Small batches are not worth a thread hand-off.
-        if self._pool is None or n < 2 * self.n_threads:
+        if self._pool is None or n < min_per_thread * self.n_threads:
             work(0, range(n))
             return
         # The calling thread takes the first chunk itself: one hand-off fewer per time step, which is what
@@ -368,21 +393,28 @@ class MujocoDynamics:
         return X[0] if single else X
 
     def rollout_feedback(
-        self, x0: Array, policy: FeedbackPolicy, noise: Array | None = None
+        self, x0: Array, policy: FeedbackPolicy | Sequence[FeedbackPolicy], noise: Array | None = None
     ) -> tuple[Array, Array]:
         """Closed-loop rollout of a feedback policy, batched over leading dims of ``x0``.
 
         Each trajectory keeps its own solver warmstart, so a batch-of-one rollout reproduces ``env.step``.
+        The batch is split into one block of rows per worker thread and each worker simulates its rows over
+        the whole horizon: a thread hand-off per time step would cost more than the physics of a few
+        trajectories (the line search's case).
 
         :param x0: initial states ``[..., nx]``.
-        :param policy: a :class:`~sb3_gps.dynamics.base.FeedbackPolicy`; its ``act(t, X_t, noise_t)`` is
-            called once per time step for the whole batch.
+        :param policy: a :class:`~sb3_gps.dynamics.base.FeedbackPolicy`, whose ``act(t, X_t, noise_t)`` is
+            called once per time step for each worker's block of rows (possibly from several threads at
+            once, on disjoint rows), or a sequence of policies, one per trajectory of a flat batch
+            ``x0[N, nx]``.
         :param noise: standard-normal action noise ``[..., T, nu]`` passed to the policy, or ``None``.
         :returns: states ``[..., T + 1, nx]`` and the commanded actions ``[..., T, nu]``.
+        :raises ValueError: on inconsistent shapes or horizons.
         """
         x0 = np.asarray(x0, dtype=np.float64)
         self._check_shapes(x0)
-        T = int(policy.horizon)
+        policies, per_trajectory = as_policy_list(policy, x0)
+        T = int(policies[0].horizon)
         lead = x0.shape[:-1]
         if noise is not None:
             noise = np.asarray(noise, dtype=np.float64)
@@ -390,17 +422,30 @@ class MujocoDynamics:
                 raise ValueError(f"noise must have shape [..., T={T}, nu={self.nu}], got {noise.shape}")
             # Noise may carry the batch (many samples from one initial state).
             lead = np.broadcast_shapes(lead, noise.shape[:-2])
-        X = np.empty(lead + (T + 1, self.nx))
-        U = np.empty(lead + (T, self.nu))
-        X[..., 0, :] = x0
-        w = np.zeros(lead + (self.nv,))
-        for t in range(T):
-            u_t = np.asarray(
-                policy.act(t, X[..., t, :], None if noise is None else noise[..., t, :]), dtype=np.float64
+        n = int(np.prod(lead, dtype=int))
+        X = np.empty((n, T + 1, self.nx))
+        U = np.empty((n, T, self.nu))
+        X[:, 0] = np.broadcast_to(x0, lead + (self.nx,)).reshape(n, self.nx)
+        noise_f = None if noise is None else np.broadcast_to(noise, lead + (T, self.nu)).reshape(n, T, self.nu)
+        warm = np.zeros((n, self.nv))
+
+        def simulate(worker: int, rows: range) -> None:
+            if not rows:
+                return
+            # One act() call per block of rows sharing a policy; one per row for per-trajectory policies.
+            groups = (
+                [(policies[i], slice(i, i + 1)) for i in rows]
+                if per_trajectory
+                else [(policies[0], slice(rows.start, rows.stop))]
             )
-            U[..., t, :] = u_t
-            X[..., t + 1, :], w = self.step_with_warmstart(X[..., t, :], u_t, w)
-        return X, U
+            for t in range(T):
+                for pol, sl in groups:
+                    u_t = pol.act(t, X[sl, t], None if noise_f is None else noise_f[sl, t])
+                    U[sl, t] = np.broadcast_to(np.asarray(u_t, dtype=np.float64), (sl.stop - sl.start, self.nu))
+                self._step_items(X[:, t], U[:, t], warm, X[:, t + 1], warm, worker, rows)
+
+        self._parallel(n, simulate, min_per_thread=1)
+        return X.reshape(lead + (T + 1, self.nx)), U.reshape(lead + (T, self.nu))
 
     # ------------------------------------------------------------------ derivatives
     def _buffer(self, key: tuple[int, int], shape: tuple[int, ...]) -> Array:

@@ -33,7 +33,8 @@ Todorov (2014), "Control-limited differential dynamic programming" (ICRA), for c
 * **Line search**: candidates ``u_t = clip(U_t + alpha k_t + K_t (x_t ⊖ X_t))`` for
   ``alphas = 10 ** linspace(0, -3, 11)`` are rolled out *batched* with one call of
   ``dynamics.rollout_feedback`` per chunk of ``line_search_batch`` alphas (largest first; the next chunk
-  is only tried if none in the chunk is accepted), costed with one batched ``cost.value`` call, and the
+  is only tried if none in the chunk is accepted), one policy per candidate so that multithreaded
+  dynamics simulate each candidate start to finish on one thread, costed with one batched ``cost.value`` call, and the
   largest alpha whose ratio ``z = (J - J_new) / -dV(alpha)`` exceeds ``c1`` is accepted, with
   ``dV(alpha) = alpha sum_t k^T Q_u + alpha^2 / 2 sum_t k^T Q_uu k``. Candidates with non-finite states,
   controls or cost are rejected.
@@ -335,7 +336,7 @@ class _TotalCost:
 
 
 class _CandidatePolicy:
-    """Batched line-search policy: candidate ``i`` applies ``U_t + alpha_i k_t + K_t (x ⊖ X_t)``, clipped."""
+    """Line-search policy for one step size: ``U_t + alpha k_t + K_t (x ⊖ X_t)``, clipped."""
 
     def __init__(
         self,
@@ -343,23 +344,23 @@ class _CandidatePolicy:
         U: Array,
         K: Array,
         k: Array,
-        alphas: Array,
+        alpha: float,
         state_diff: StateDiff,
         bounds: tuple[Array, Array] | None,
     ) -> None:
-        self._X, self._U, self._K = X, U, K
-        # Precompute alpha_i * k_t for all candidates: [T, n, nu].
-        self._ak = alphas[None, :, None] * k[:, None, :]
+        self._X, self._K = X, K
+        # The feedforward part U_t + alpha k_t for all t at once.
+        self._u_ff = U + alpha * k
         self._state_diff = state_diff
         self._bounds = bounds
 
     @property
     def horizon(self) -> int:
-        return self._U.shape[0]
+        return self._u_ff.shape[0]
 
     def act(self, t: int, x: Array, noise: Array | None = None) -> Array:
-        dx = self._state_diff(np.broadcast_to(self._X[t], x.shape), x)
-        u = self._U[t] + self._ak[t] + dx @ self._K[t].T
+        dx = self._state_diff(self._X[t], x)
+        u = self._u_ff[t] + dx @ self._K[t].T
         if self._bounds is not None:
             u = np.clip(u, self._bounds[0], self._bounds[1])
         return u
@@ -725,11 +726,12 @@ class ILQG:
                 continue
             idx = np.asarray(batch)
             chunk = self.alphas[idx]
-            policy = _CandidatePolicy(X, U, bp.K, bp.k, chunk, state_diff, bounds)
+            # One policy per candidate, so that multithreaded dynamics can run each over the whole horizon.
+            policies = [_CandidatePolicy(X, U, bp.K, bp.k, float(a), state_diff, bounds) for a in chunk]
             x0s = np.broadcast_to(x0, (chunk.size, nx)).copy()
             # Diverging candidates are expected (they are rejected), so silence their overflow warnings.
             with np.errstate(all="ignore"):
-                Xc, Uc = self.dynamics.rollout_feedback(x0s, policy)
+                Xc, Uc = self.dynamics.rollout_feedback(x0s, policies)
                 Xc = np.asarray(Xc, dtype=np.float64)
                 Uc = np.asarray(Uc, dtype=np.float64)
                 valid = np.all(np.isfinite(Xc), axis=(1, 2)) & np.all(np.isfinite(Uc), axis=(1, 2))
