@@ -85,3 +85,67 @@ def replay_in_env(env: gym.Env[Any, Any], x0: Array, U: Array, seed: int | None 
         vel.append(float(info.get("x_velocity", np.nan)))
         states.append(np.concatenate([d.qpos, d.qvel, d.act]))
     return EnvReplay(np.array(states), np.array(rewards), np.array(healthy, dtype=bool), np.array(vel))
+
+
+@dataclass
+class PolicyEpisode:
+    """One deterministic episode of a policy in the real env.
+
+    :param seed: the reset seed.
+    :param healthy_steps: steps before the env's own health check first failed (or the episode ended).
+    :param mean_velocity: mean reported forward velocity over the first ``horizon`` steps.
+    :param total_reward: the stock return of the whole episode (termination respected).
+    :param length: the episode's length.
+    """
+
+    seed: int
+    healthy_steps: int
+    mean_velocity: float
+    total_reward: float
+    length: int
+
+
+def evaluate_policy_episodes(
+    predict: Any, env_id: str, seeds: list[int], horizon: int = 500, max_steps: int = 1000
+) -> list[PolicyEpisode]:
+    """Run ``predict(obs) -> action`` deterministically from each reset seed in a fresh ``env_id`` env.
+
+    Health is the env's own ``is_healthy`` (all steps count as healthy for envs without one); the episode
+    ends on the env's termination or after ``max_steps`` steps (gymnasium's stock limit is 1000).
+
+    :param predict: maps an observation to an action (e.g. ``lambda o: model.predict(o, deterministic=True)[0]``).
+    :param env_id: a registered MuJoCo env id.
+    :param seeds: reset seeds (use ones not used in training).
+    :param horizon: steps over which health and velocity are judged (the training horizon).
+    :param max_steps: episode length limit for the return.
+    :return: one record per seed.
+    """
+    env = gym.make(env_id, max_episode_steps=max_steps)
+    out = []
+    try:
+        for seed in seeds:
+            obs, _ = env.reset(seed=seed)
+            u: Any = env.unwrapped
+            healthy_steps, vel, total, n = None, [], 0.0, 0
+            for t in range(max_steps):
+                obs, r, terminated, truncated, info = env.step(predict(obs))
+                total += float(r)
+                n += 1
+                if t < horizon:
+                    vel.append(float(info.get("x_velocity", np.nan)))
+                if healthy_steps is None and not bool(getattr(u, "is_healthy", True)):
+                    healthy_steps = t
+                if terminated or truncated:
+                    break
+            out.append(
+                PolicyEpisode(
+                    seed=int(seed),
+                    healthy_steps=int(n if healthy_steps is None else healthy_steps),
+                    mean_velocity=float(np.mean(vel)) if vel else float("nan"),
+                    total_reward=total,
+                    length=n,
+                )
+            )
+    finally:
+        env.close()
+    return out

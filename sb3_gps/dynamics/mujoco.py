@@ -126,6 +126,9 @@ class MujocoDynamics:
         self._step_bufs = [np.zeros(self._step_size) for _ in range(self.n_threads)]
         self._pool = ThreadPoolExecutor(max_workers=self.n_threads - 1) if self.n_threads > 1 else None
         self._scratch: dict[tuple[int, int], Array] = {}
+        #: Env transitions simulated so far by every method (steps, rollouts, line searches, finite
+        #: differences), so that algorithms can report their total simulation effort honestly.
+        self.simulated_steps = 0
         self._model_list: list[mujoco.MjModel] = []
 
     # ------------------------------------------------------------------ construction
@@ -323,6 +326,7 @@ class MujocoDynamics:
             else np.broadcast_to(np.asarray(warmstart, np.float64), lead + (self.nv,)).reshape(-1, self.nv)
         )
         out_x = np.empty((n, self.nx))
+        self.simulated_steps += n
         out_w = np.empty((n, self.nv))
         self._parallel(n, lambda worker, items: self._step_items(xf, uf, wf, out_x, out_w, worker, items))
         return out_x.reshape(lead + (self.nx,)), out_w.reshape(lead + (self.nv,))
@@ -362,6 +366,7 @@ class MujocoDynamics:
         X0 = np.broadcast_to(X0, (n, self.nx))
         Ub = np.broadcast_to(Ub, (n, T, self.nu))
         fs = self.frame_skip
+        self.simulated_steps += n * T
         # Each action is held for frame_skip physics steps; one rollout call carries the warmstart across
         # steps exactly as the env's persistent MjData does.
         controls = np.repeat(Ub, fs, axis=1)
@@ -424,6 +429,7 @@ class MujocoDynamics:
             lead = np.broadcast_shapes(lead, noise.shape[:-2])
         n = int(np.prod(lead, dtype=int))
         X = np.empty((n, T + 1, self.nx))
+        self.simulated_steps += n * T
         U = np.empty((n, T, self.nu))
         X[:, 0] = np.broadcast_to(x0, lead + (self.nx,)).reshape(n, self.nx)
         noise_f = None if noise is None else np.broadcast_to(noise, lead + (T, self.nu)).reshape(n, T, self.nu)
@@ -493,6 +499,7 @@ class MujocoDynamics:
         npert = ndx + nu
         signs = (1.0, -1.0) if centered else (1.0,)
         P = 1 + npert * len(signs)
+        self.simulated_steps += T * P
 
         # Perturbed states and controls, [T, P, ...]; row 0 is the nominal.
         qpos, qvel, act = self.split(X)

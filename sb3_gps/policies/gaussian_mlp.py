@@ -139,6 +139,11 @@ class GaussianMlpPolicy(BasePolicy):
         layers.append(nn.Linear(width, n_act))
         self.mean_net = nn.Sequential(*layers)
         self.log_std = nn.Parameter(th.full((n_act,), self.log_std_init))
+        # Fixed input standardization (identity until set_input_normalization): MuJoCo observations mix
+        # positions and velocities of very different scales, which slows any fit of an unnormalized MLP.
+        # Buffers, so they are saved with the state dict and excluded from the flat parameter vector.
+        self.register_buffer("obs_shift", th.zeros(n_obs))
+        self.register_buffer("obs_scale", th.ones(n_obs))
         self.to(dtype)
 
     # ------------------------------------------------------------------ SB3 plumbing
@@ -192,7 +197,33 @@ class GaussianMlpPolicy(BasePolicy):
         :param obs: observations ``[..., nobs]`` (cast to the parameters' dtype).
         :return: mean actions ``[..., nu]``.
         """
-        return self.mean_net(self._as_input(obs))
+        return self.mean_net((self._as_input(obs) - self._obs_shift()) / self._obs_scale())
+
+    def _obs_shift(self) -> th.Tensor:
+        shift = self.obs_shift
+        assert isinstance(shift, th.Tensor)
+        return shift
+
+    def _obs_scale(self) -> th.Tensor:
+        scale = self.obs_scale
+        assert isinstance(scale, th.Tensor)
+        return scale
+
+    def set_input_normalization(self, shift: ArrayLike, scale: ArrayLike) -> None:
+        """Standardize inputs as ``(obs - shift) / scale`` before the network (e.g. sample mean and std).
+
+        :param shift: ``[nobs]``.
+        :param scale: positive ``[nobs]``; entries below 1e-6 are raised to 1e-6.
+        :raises ValueError: on wrong shapes or non-finite values.
+        """
+        sh = np.asarray(shift, dtype=np.float64)
+        sc = np.asarray(scale, dtype=np.float64)
+        finite = bool(np.all(np.isfinite(sh)) and np.all(np.isfinite(sc)))
+        if sh.shape != (self.n_obs,) or sc.shape != (self.n_obs,) or not finite:
+            raise ValueError(f"shift and scale must be finite vectors [nobs={self.n_obs}], got {sh.shape}, {sc.shape}.")
+        with th.no_grad():
+            self._obs_shift().copy_(th.as_tensor(sh))
+            self._obs_scale().copy_(th.as_tensor(np.maximum(sc, 1e-6)))
 
     def distribution(self, obs: th.Tensor) -> th.distributions.Independent:
         """The action distribution, a diagonal Gaussian with event shape ``[nu]``.
@@ -229,10 +260,10 @@ class GaussianMlpPolicy(BasePolicy):
         o = self._as_input(obs)
         lead = o.shape[:-1]
         flat = o.reshape(-1, self.n_obs)
-        net = self.mean_net
+        net, shift, scale = self.mean_net, self._obs_shift(), self._obs_scale()
 
         def mean_twice(x: th.Tensor) -> tuple[th.Tensor, th.Tensor]:
-            y = net(x)
+            y = net((x - shift) / scale)
             return y, y
 
         if flat.shape[0] == 0:

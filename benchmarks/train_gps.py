@@ -1,0 +1,92 @@
+"""Train a GPS algorithm on a stock MuJoCo env and evaluate it as the GPS issue asks.
+
+Evaluation: deterministic policy episodes from ``--eval-episodes`` held-out reset seeds (starting at
+``--eval-seed``, disjoint from the training conditions' seeds ``0 .. n_conditions-1``):
+
+* (a) the fraction of episodes passing the env's own health checks for the first ``horizon`` steps;
+* (b) mean forward velocity over those steps, against the guiding (trajectory-distribution mean) velocity;
+* (c) the stock return over a full 1000-step episode (termination respected).
+
+Run: ``OPENBLAS_NUM_THREADS=1 .venv/bin/python benchmarks/train_gps.py --env Hopper-v5 --iterations 40``.
+Writes TensorBoard logs, ``model.zip`` and ``evaluation.json`` to ``--out`` (default ``runs/gps/<algo>_<env>``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import logging
+import time
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+
+
+def main() -> None:
+    from sb3_gps.algos import ConstrainedGPS
+    from sb3_gps.evaluation import evaluate_policy_episodes
+
+    algos = {"cgps": ConstrainedGPS}
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--algo", choices=sorted(algos), default="cgps")
+    p.add_argument("--env", default="Hopper-v5")
+    p.add_argument("--iterations", type=int, default=40)
+    p.add_argument("--conditions", type=int, default=4)
+    p.add_argument("--samples", type=int, default=5)
+    p.add_argument("--horizon", type=int, default=500)
+    p.add_argument("--seed", type=int, default=0)
+    p.add_argument("--eval-episodes", type=int, default=20)
+    p.add_argument("--eval-seed", type=int, default=1000)
+    p.add_argument("--out", type=Path, default=None)
+    args = p.parse_args()
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
+    out = args.out or Path("runs/gps") / f"{args.algo}_{args.env}"
+    out.mkdir(parents=True, exist_ok=True)
+    start = time.perf_counter()
+    model = algos[args.algo](
+        "MlpPolicy",
+        args.env,
+        n_conditions=args.conditions,
+        n_samples=args.samples,
+        horizon=args.horizon,
+        seed=args.seed,
+        tensorboard_log=str(out / "tb"),
+        verbose=1,
+    )
+    per_iteration = args.conditions * (args.samples + 1) * args.horizon
+    model.learn(total_timesteps=args.iterations * per_iteration, tb_log_name=args.algo)
+    train_s = time.perf_counter() - start
+    model.save(out / "model")
+    dyn = model.dynamics
+    guiding_v = float(np.mean([(q.X_ref[-1, 0] - q.X_ref[0, 0]) / (args.horizon * dyn.dt) for q in model.controllers]))
+    episodes = evaluate_policy_episodes(
+        lambda o: model.predict(o, deterministic=True)[0],
+        args.env,
+        list(range(args.eval_seed, args.eval_seed + args.eval_episodes)),
+        horizon=args.horizon,
+    )
+    healthy = np.mean([e.healthy_steps >= args.horizon for e in episodes])
+    vel = float(np.mean([e.mean_velocity for e in episodes]))
+    summary = {
+        "env": args.env,
+        "algo": args.algo,
+        "iterations": model.iteration,
+        "train_seconds": train_s,
+        "num_timesteps": model.num_timesteps,
+        "sim_steps": dyn.simulated_steps,
+        "temperature": model.temperature,
+        "healthy_fraction": float(healthy),
+        "policy_velocity": vel,
+        "guiding_velocity": guiding_v,
+        "velocity_ratio": vel / guiding_v if guiding_v else float("nan"),
+        "mean_return_1000": float(np.mean([e.total_reward for e in episodes])),
+        "mean_length_1000": float(np.mean([e.length for e in episodes])),
+        "episodes": [asdict(e) for e in episodes],
+    }
+    (out / "evaluation.json").write_text(json.dumps(summary, indent=2))
+    print(json.dumps({k: v for k, v in summary.items() if k != "episodes"}, indent=2))
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,504 @@
+"""Machinery shared by the guided policy search algorithms: an SB3 ``BaseAlgorithm`` over MuJoCo dynamics.
+
+A GPS run has ``n_conditions`` initial states, one Gaussian trajectory distribution ``q_i`` per condition
+(a :class:`~sb3_gps.trajopt.controller.LinearGaussianController`), a parametric policy and an iteration that
+alternates trajectory optimization with policy optimization. This class owns what does not depend on the
+algorithm: building the dynamics from the env, conditions, initial trajectory distributions (MPC + soft
+iLQG, or demonstrations), sampling, the weighted policy fit, the SB3 ``learn`` loop with callbacks and
+logging, and persistence (``save``/``load``).
+
+Counting. ``num_timesteps`` counts env steps of *sample rollouts* (trajectory-distribution and policy
+samples), the quantity SB3 algorithms count. Finite-difference perturbations, line-search candidates and
+MPC planning are simulation too; they are logged as ``time/sim_steps`` (every env transition the dynamics
+simulated, samples included) so that benchmarks can compare total simulation effort honestly.
+"""
+
+from __future__ import annotations
+
+import logging
+import time
+from abc import abstractmethod
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from typing import Any, ClassVar, TypeVar
+
+import gymnasium as gym
+import numpy as np
+import torch as th
+from gymnasium import spaces
+from gymnasium.envs.mujoco import MujocoEnv
+from scipy.optimize import minimize
+from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.callbacks import BaseCallback
+from stable_baselines3.common.policies import BasePolicy
+from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback
+
+from sb3_gps.algos.state import ArrayStore
+from sb3_gps.costs.base import Cost
+from sb3_gps.costs.locomotion import LocomotionCost
+from sb3_gps.dynamics.base import Array
+from sb3_gps.dynamics.mujoco import MujocoDynamics
+from sb3_gps.policies.feedback import PolicyOnStates
+from sb3_gps.policies.gaussian_mlp import GaussianMlpPolicy
+from sb3_gps.trajopt.controller import LinearGaussianController
+from sb3_gps.trajopt.ilqg import ILQG
+from sb3_gps.trajopt.planner import TrajectoryPlanner
+
+logger = logging.getLogger(__name__)
+
+SelfGPS = TypeVar("SelfGPS", bound="GuidedPolicySearch")
+
+Demonstration = tuple[Array, Array]
+"""``(X[T + 1, nx], U[T, nu])``: states and actions of one demonstration."""
+
+
+@dataclass
+class IterationTimes:
+    """Wall time of one GPS iteration by phase (seconds)."""
+
+    trajopt: float = 0.0
+    fd: float = 0.0
+    sampling: float = 0.0
+    policy_fit: float = 0.0
+    extra: dict[str, float] = field(default_factory=dict)
+
+
+def _mujoco_env(env: gym.Env[Any, Any] | str) -> gym.Env[Any, Any]:
+    """The env, made if an id, after checking that GPS can run on it (clear errors otherwise)."""
+    made = gym.make(env) if isinstance(env, str) else env
+    if not isinstance(made, gym.Env):
+        raise TypeError(f"GPS needs a Gymnasium env or env id, got {type(made).__name__}")
+    if not isinstance(made.action_space, spaces.Box):
+        raise TypeError(f"GPS needs a continuous Box action space, got {made.action_space!r}")
+    if not isinstance(made.unwrapped, MujocoEnv):
+        raise TypeError(
+            f"GPS linearizes MuJoCo dynamics; {type(made.unwrapped).__name__} is not a Gymnasium MuJoCo env"
+        )
+    return made
+
+
+class GuidedPolicySearch(BaseAlgorithm):
+    """Base class of :class:`~sb3_gps.algos.constrained.ConstrainedGPS` and the other GPS algorithms.
+
+    :param policy: ``"MlpPolicy"`` or a :class:`~sb3_gps.policies.gaussian_mlp.GaussianMlpPolicy` subclass.
+    :param env: a Gymnasium MuJoCo env or registered id (one env; GPS simulates its own dynamics).
+    :param n_conditions: number of initial states, drawn from the env's reset distribution with seeds
+        ``condition_seed, condition_seed + 1, ...`` (ignored when ``conditions`` or ``demonstrations`` give
+        the initial states).
+    :param conditions: explicit initial states ``[n, nx]``, or ``None``.
+    :param condition_seed: first reset seed of the conditions (default 0; evaluate on other seeds).
+    :param horizon: trajectory length ``T`` (default 500, as the thesis).
+    :param cost: the trajectory cost; ``LocomotionCost.for_env(env id)`` if ``None``. Any
+        :class:`~sb3_gps.costs.base.Cost` works, e.g. one learned by :class:`~sb3_gps.ioc.LocalIOC`.
+    :param demonstrations: optional ``(X[T + 1, nx], U[T, nu])`` per condition to start from instead of
+        MPC (their first states become the conditions).
+    :param n_samples: samples per condition and iteration from each trajectory distribution (default 5).
+    :param temperature: cost scale: the trajectory objectives use ``cost / temperature``, so the soft
+        trajectory distributions have covariance ``temperature * Q_uu^{-1}`` (default 1).
+    :param initial_refine_iterations: iLQG iterations that adapt the first condition's plan to the other
+        conditions (default 20).
+    :param policy_fit_iterations: L-BFGS iterations per policy fit (default 100).
+    :param policy_kwargs: keyword arguments of the policy (default: float64 parameters, for L-BFGS).
+    :param n_threads: simulation threads; ``None`` means the number of cores.
+    :param tensorboard_log: TensorBoard log folder, or ``None``.
+    :param verbose: 0 none, 1 info, 2 debug (SB3's convention).
+    :param seed: seed of numpy, torch and the samples.
+    :param device: torch device (default ``"cpu"``: the policies are small).
+    :param _init_setup_model: build the model now (SB3 internals; ``load`` passes ``False``).
+    :raises TypeError: for a non-MuJoCo env or a non-Box action space.
+    :raises ValueError: for ``n_conditions < 1``, demonstrations of the wrong shape, or bad settings.
+    """
+
+    policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"MlpPolicy": GaussianMlpPolicy}
+    policy: GaussianMlpPolicy
+
+    def __init__(
+        self,
+        policy: str | type[GaussianMlpPolicy],
+        env: GymEnv | str | None,
+        *,
+        n_conditions: int = 4,
+        conditions: Array | None = None,
+        condition_seed: int = 0,
+        horizon: int = 500,
+        cost: Cost | None = None,
+        demonstrations: Sequence[Demonstration] | None = None,
+        n_samples: int = 5,
+        temperature: float = 1.0,
+        initial_refine_iterations: int = 20,
+        policy_fit_iterations: int = 100,
+        policy_kwargs: dict[str, Any] | None = None,
+        n_threads: int | None = None,
+        tensorboard_log: str | None = None,
+        verbose: int = 0,
+        seed: int | None = None,
+        device: th.device | str = "cpu",
+        _init_setup_model: bool = True,
+    ) -> None:
+        if n_conditions < 1:
+            raise ValueError(f"n_conditions must be >= 1, got {n_conditions}")
+        if horizon < 2:
+            raise ValueError(f"horizon must be >= 2, got {horizon}")
+        if n_samples < 1:
+            raise ValueError(f"n_samples must be >= 1, got {n_samples}")
+        if not (temperature > 0.0 and np.isfinite(temperature)):
+            raise ValueError(f"temperature must be positive and finite, got {temperature}")
+        if env is not None and not hasattr(env, "num_envs"):
+            env = _mujoco_env(env)  # type: ignore[arg-type]
+        kwargs = {"dtype": th.float64} if policy_kwargs is None else dict(policy_kwargs)
+        super().__init__(
+            policy,
+            env,
+            learning_rate=0.0,
+            policy_kwargs=kwargs,
+            tensorboard_log=tensorboard_log,
+            verbose=verbose,
+            device=device,
+            support_multi_env=False,
+            seed=seed,
+            supported_action_spaces=(spaces.Box,),
+        )
+        self.n_conditions = int(n_conditions)
+        self.condition_seed = int(condition_seed)
+        self.horizon = int(horizon)
+        self.cost = cost
+        self.n_samples = int(n_samples)
+        self.temperature = float(temperature)
+        self.initial_refine_iterations = int(initial_refine_iterations)
+        self.policy_fit_iterations = int(policy_fit_iterations)
+        self.n_threads = n_threads
+        self._explicit_conditions = None if conditions is None else np.array(conditions, dtype=np.float64)
+        self._demonstrations = (
+            None
+            if demonstrations is None
+            else [(np.array(X, dtype=np.float64), np.array(U, dtype=np.float64)) for X, U in demonstrations]
+        )
+        self.iteration = 0
+        # Created here, not in _setup_model: a loaded run gets its saved generator back (SB3 restores the
+        # attributes before calling _setup_model) and so continues the same sample sequence.
+        self.rng = np.random.default_rng(seed)
+        self.dynamics: MujocoDynamics | None = None
+        self.gps_state = ArrayStore()
+        self.controllers: list[LinearGaussianController] = []
+        if _init_setup_model:
+            self._setup_model()
+
+    # ------------------------------------------------------------------ setup
+    def _setup_model(self) -> None:
+        """Build the policy, the dynamics, the cost and the conditions (SB3 hook, also called by ``load``)."""
+        self._setup_lr_schedule()
+        self.set_random_seed(self.seed)
+        self.policy = self.policy_class(  # type: ignore[assignment]
+            self.observation_space, self.action_space, **self.policy_kwargs
+        ).to(self.device)
+        if not isinstance(self.policy, GaussianMlpPolicy):
+            raise TypeError(f"GPS needs a GaussianMlpPolicy, got {type(self.policy).__name__}")
+        if self.env is None:
+            return  # loaded for prediction only
+        gym_env = self.env.envs[0] if hasattr(self.env, "envs") else None  # type: ignore[attr-defined]
+        if gym_env is None:
+            raise TypeError("GPS needs a DummyVecEnv-wrapped env (a plain env or env id is wrapped so)")
+        self.dynamics = MujocoDynamics.from_env(gym_env, n_threads=self.n_threads)
+        env_id = gym_env.unwrapped.spec.id if gym_env.unwrapped.spec is not None else None
+        if self.cost is None:
+            if env_id is None:
+                raise ValueError("the env has no registered id; pass cost= explicitly")
+            self.cost = LocomotionCost.for_env(env_id)
+        self.env_id = env_id
+        self.conditions = self._make_conditions()
+
+    def _make_conditions(self) -> Array:
+        dyn = self._dyn()
+        if self._demonstrations is not None:
+            T = self.horizon
+            for i, (X, U) in enumerate(self._demonstrations):
+                if X.shape != (T + 1, dyn.nx) or U.shape != (T, dyn.nu):
+                    raise ValueError(
+                        f"demonstration {i} must be X[T+1={T + 1}, nx={dyn.nx}], U[T={T}, nu={dyn.nu}]; "
+                        f"got {X.shape}, {U.shape}"
+                    )
+                if not (np.all(np.isfinite(X)) and np.all(np.isfinite(U))):
+                    raise ValueError(f"demonstration {i} has non-finite entries")
+            if not self._demonstrations:
+                raise ValueError("demonstrations is empty")
+            return np.stack([X[0] for X, _ in self._demonstrations])
+        if self._explicit_conditions is not None:
+            c = self._explicit_conditions
+            if c.ndim != 2 or c.shape[1] != dyn.nx or c.shape[0] < 1:
+                raise ValueError(f"conditions must have shape [n >= 1, nx={dyn.nx}], got {c.shape}")
+            return c.copy()
+        return np.stack([dyn.initial_state(seed=self.condition_seed + i) for i in range(self.n_conditions)])
+
+    def _dyn(self) -> MujocoDynamics:
+        if self.dynamics is None:
+            raise RuntimeError("this model has no env (loaded for prediction only); pass env= to load() to train")
+        return self.dynamics
+
+    def _cost(self) -> Cost:
+        if self.cost is None:
+            raise RuntimeError("the model has no cost")
+        return self.cost
+
+    # ------------------------------------------------------------------ trajectory distributions
+    def _initial_controllers(self) -> list[LinearGaussianController]:
+        """Soft-optimal linear-Gaussian distributions around an initial trajectory per condition.
+
+        From demonstrations: soft iLQG started at each demonstration's actions. Otherwise the first
+        condition is planned by MPC + soft iLQG (:class:`~sb3_gps.trajopt.planner.TrajectoryPlanner`); the
+        others start from that plan's *closed-loop* controller run from their own initial state (an
+        open-loop replay drifts off a gait within a few hundred steps) and are refined by soft iLQG. This
+        costs one MPC run instead of one per condition.
+        """
+        dyn, cost, T = self._dyn(), self._cost(), self.horizon
+        refiner = ILQG(dyn, cost, temperature=self.temperature)
+        out: list[LinearGaussianController] = []
+        if self._demonstrations is not None:
+            for x0, (_, U) in zip(self.conditions, self._demonstrations, strict=True):
+                res = refiner.solve(x0, U, max_iter=self.initial_refine_iterations)
+                out.append(self._require_controller(res.controller))
+            return out
+        if self.env_id is not None:
+            planner = TrajectoryPlanner.for_env(self.env_id, dyn, cost)
+        else:
+            planner = TrajectoryPlanner(dyn, cost)
+        planner.refiner = refiner
+        first = planner.plan(self.conditions[0], T, planner.default_initial_guess())
+        out.append(first.controller)
+        mean_first = LinearGaussianController(
+            first.controller.X_ref,
+            first.controller.U_ref,
+            first.controller.K,
+            first.controller.k,
+            None,
+            dyn.state_diff,
+            dyn.control_bounds,
+        )
+        for x0 in self.conditions[1:]:
+            _, U0 = dyn.rollout_feedback(x0, mean_first)
+            res = refiner.solve(x0, U0, max_iter=self.initial_refine_iterations)
+            out.append(self._require_controller(res.controller))
+        return out
+
+    @staticmethod
+    def _require_controller(c: LinearGaussianController | None) -> LinearGaussianController:
+        if c is None:
+            raise RuntimeError("soft iLQG found no positive-definite Q_uu; raise the cost's control weight")
+        return c
+
+    def _recenter(self, c: LinearGaussianController) -> LinearGaussianController:
+        """The same distribution with ``k = 0``: its mean trajectory becomes the reference."""
+        dyn = self._dyn()
+        X, U = dyn.rollout_feedback(
+            c.X_ref[0], LinearGaussianController(c.X_ref, c.U_ref, c.K, c.k, None, dyn.state_diff, dyn.control_bounds)
+        )
+        return LinearGaussianController(X, U, c.K, None, c.chol, dyn.state_diff, dyn.control_bounds)
+
+    # ------------------------------------------------------------------ sampling
+    def _sample(self, controller: LinearGaussianController, x0: Array, n: int) -> tuple[Array, Array]:
+        """``n`` rollouts of a trajectory distribution on the true dynamics (counted in ``num_timesteps``)."""
+        noise = controller.sample_noise(self.rng, (n,))
+        X, U = self._dyn().rollout_feedback(np.broadcast_to(x0, (n, x0.shape[0])).copy(), controller, noise)
+        self._pending_steps += n * self.horizon
+        return np.asarray(X), np.asarray(U)
+
+    def _policy_rollouts(self, deterministic: bool = True) -> tuple[Array, Array]:
+        """One rollout of the policy (its mean if ``deterministic``) from every condition."""
+        dyn = self._dyn()
+        pol = PolicyOnStates(self.policy, dyn, self.horizon)
+        noise = None if deterministic else self.rng.standard_normal((len(self.conditions), self.horizon, dyn.nu))
+        X, U = dyn.rollout_feedback(self.conditions.copy(), pol, noise)
+        self._pending_steps += len(self.conditions) * self.horizon
+        return np.asarray(X), np.asarray(U)
+
+    def trajectory_costs(self, X: Array, U: Array) -> Array:
+        """Total cost of trajectories ``X[..., T + 1, nx], U[..., T, nu]`` under the task cost (NaN -> inf)."""
+        with np.errstate(all="ignore"):
+            c = np.sum(np.asarray(self._cost().value(X, U), dtype=np.float64), axis=-1)
+        return np.where(np.isfinite(c), c, np.inf)
+
+    # ------------------------------------------------------------------ policy fit
+    def _fit_policy_mean(self, obs: Array, targets: Array, weights: Array) -> tuple[float, float, bool]:
+        """Weighted least squares on the policy mean: ``min 1/2 mean_n (a_n - mu(o_n))^T W_n (a_n - mu(o_n))``.
+
+        L-BFGS from the current parameters (``policy_fit_iterations`` iterations). A fit that ends with a
+        non-finite loss or a worse one than it started with is rejected (parameters restored, warning).
+
+        :param obs: observations ``[N, nobs]``.
+        :param targets: target actions ``[N, nu]``.
+        :param weights: weight matrices ``[N, nu, nu]``.
+        :return: ``(initial loss, final loss, accepted)``.
+        """
+        pol = self.policy
+        o = th.as_tensor(obs, dtype=pol.dtype)
+        a = th.as_tensor(targets, dtype=pol.dtype)
+        W = th.as_tensor(weights, dtype=pol.dtype)
+
+        def loss_fn(p: GaussianMlpPolicy) -> th.Tensor:
+            r = a - p.mean_actions(o)
+            return 0.5 * th.einsum("ni,nij,nj->n", r, W, r).mean()
+
+        theta0 = pol.get_numpy(include_log_std=False)
+        f0, _ = pol.loss_and_flat_grad(theta0, loss_fn, include_log_std=False)
+
+        def fun(theta: Array) -> tuple[float, Array]:
+            return pol.loss_and_flat_grad(theta, loss_fn, include_log_std=False)
+
+        res = minimize(fun, theta0, jac=True, method="L-BFGS-B", options={"maxiter": self.policy_fit_iterations})
+        f1 = float(res.fun)
+        if not np.isfinite(f1) or not np.all(np.isfinite(res.x)) or f1 > f0:
+            logger.warning("policy fit rejected (loss %.4g -> %.4g); keeping the previous parameters", f0, f1)
+            pol.set_from_numpy(theta0, include_log_std=False)
+            return f0, f0, False
+        pol.set_from_numpy(res.x, include_log_std=False)
+        return f0, f1, True
+
+    def _set_input_normalization(self, X: Array) -> None:
+        """Standardize the policy's inputs with the observations of states ``X[..., nx]`` (done once)."""
+        obs = self._dyn().obs(X.reshape(-1, X.shape[-1]))
+        self.policy.set_input_normalization(obs.mean(axis=0), obs.std(axis=0))
+
+    # ------------------------------------------------------------------ the SB3 loop
+    @abstractmethod
+    def _initialize(self) -> None:
+        """Initial trajectory distributions and any pretraining (first ``learn`` only)."""
+
+    @abstractmethod
+    def _train_iteration(self) -> IterationTimes:
+        """One GPS iteration; records its statistics in ``self.logger``."""
+
+    @abstractmethod
+    def _save_state(self) -> None:
+        """Copy the run's state into :attr:`gps_state` (before ``save``)."""
+
+    @abstractmethod
+    def _restore_state(self) -> None:
+        """Rebuild the run's state from :attr:`gps_state` (after ``load``)."""
+
+    @property
+    def initialized(self) -> bool:
+        """Whether the trajectory distributions exist (after the first ``learn`` or a ``load``)."""
+        return bool(self.controllers)
+
+    def learn(
+        self: SelfGPS,
+        total_timesteps: int,
+        callback: MaybeCallback = None,
+        log_interval: int = 1,
+        tb_log_name: str = "GPS",
+        reset_num_timesteps: bool = True,
+        progress_bar: bool = False,
+    ) -> SelfGPS:
+        """Run GPS iterations until ``num_timesteps`` (sample env steps) reaches ``total_timesteps``.
+
+        The callbacks' ``on_step`` is called once per sample env step, after each iteration (so
+        ``EvalCallback(eval_freq=...)`` and ``CheckpointCallback(save_freq=...)`` count env steps as usual);
+        returning ``False`` stops training after the current iteration.
+
+        :param total_timesteps: sample env steps to train for.
+        :param callback: SB3 callback(s).
+        :param log_interval: dump the logger every this many iterations.
+        :param tb_log_name: TensorBoard run name.
+        :param reset_num_timesteps: start counting from zero (``False`` continues a loaded run's count).
+        :param progress_bar: show SB3's progress bar.
+        :return: this model.
+        """
+        dyn = self._dyn()
+        total, cb = self._setup_learn(total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar)
+        cb.on_training_start(locals(), globals())
+        self._pending_steps = 0
+        if not self.initialized:
+            t0 = time.perf_counter()
+            self._initialize()
+            self.logger.record("time/initialization_s", time.perf_counter() - t0)
+        keep_going = self._advance(cb, self._pending_steps)
+        while keep_going and self.num_timesteps < total:
+            self._pending_steps = 0
+            t0 = time.perf_counter()
+            times = self._train_iteration()
+            self.iteration += 1
+            self._n_updates += 1
+            self.logger.record("gps/iteration", self.iteration)
+            self.logger.record("time/iteration_s", time.perf_counter() - t0)
+            self.logger.record("time/trajopt_s", times.trajopt)
+            self.logger.record("time/fd_s", times.fd)
+            self.logger.record("time/sampling_s", times.sampling)
+            self.logger.record("time/policy_fit_s", times.policy_fit)
+            for k, v in times.extra.items():
+                self.logger.record(f"time/{k}", v)
+            keep_going = self._advance(cb, self._pending_steps)
+            self.logger.record("time/sim_steps", dyn.simulated_steps)
+            self.logger.record("time/total_timesteps", self.num_timesteps)
+            self.logger.record("time/time_elapsed", (time.time_ns() - self.start_time) / 1e9)
+            if log_interval > 0 and self.iteration % log_interval == 0:
+                self.logger.dump(step=self.num_timesteps)
+        cb.on_training_end()
+        return self
+
+    def _advance(self, callback: BaseCallback, steps: int) -> bool:
+        """Count ``steps`` sample env steps, calling the callback's ``on_step`` once each."""
+        keep_going = True
+        for _ in range(int(steps)):
+            self.num_timesteps += 1
+            if not callback.on_step():
+                keep_going = False
+        return keep_going
+
+    # ------------------------------------------------------------------ persistence
+    def _excluded_save_params(self) -> list[str]:
+        """Live objects rebuilt by ``_setup_model`` or kept in :attr:`gps_state` are not pickled."""
+        return [*super()._excluded_save_params(), "dynamics", "controllers", "gps_state", "_pending_steps"]
+
+    def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
+        """The policy and the run's arrays, both as state dicts (loaded with ``weights_only=True``)."""
+        return ["policy", "gps_state"], []
+
+    def save(self, path: Any, exclude: Any = None, include: Any = None) -> None:
+        """Save everything needed to continue learning: policy, trajectory distributions, duals, samples.
+
+        :param path: file path (``.zip`` appended if missing) or file-like object.
+        :param exclude: extra attribute names not to save.
+        :param include: attribute names to save although excluded by default.
+        """
+        self.gps_state.clear()
+        if self.initialized:
+            self._save_state()
+        super().save(path, exclude=exclude, include=include)
+
+    def set_parameters(
+        self, load_path_or_dict: Any, exact_match: bool = True, device: th.device | str = "auto"
+    ) -> None:
+        """SB3's parameter loading, then the run's state is rebuilt from :attr:`gps_state`.
+
+        :param load_path_or_dict: a saved file or a dict of state dicts.
+        :param exact_match: require every saved module.
+        :param device: torch device.
+        """
+        super().set_parameters(load_path_or_dict, exact_match=exact_match, device=device)
+        if self.dynamics is not None and len(self.gps_state._buffers) > 0:
+            self._restore_state()
+
+    def state_arrays(self, name: str, i: int) -> Array:
+        """A stored array of condition ``i`` (after ``save``/``load``; for tests and inspection)."""
+        return self.gps_state.get(f"c{i}_{name}")
+
+    def _put(self, name: str, i: int, value: Any) -> None:
+        self.gps_state.put(f"c{i}_{name}", value)
+
+    def _get(self, name: str, i: int) -> Array:
+        return self.gps_state.get(f"c{i}_{name}")
+
+    def _controller_from_store(self, i: int) -> LinearGaussianController:
+        dyn = self._dyn()
+        return LinearGaussianController(
+            self._get("X", i),
+            self._get("U", i),
+            self._get("K", i),
+            self._get("k", i),
+            self._get("chol", i),
+            dyn.state_diff,
+            dyn.control_bounds,
+        )
+
+    def _controller_to_store(self, i: int, c: LinearGaussianController) -> None:
+        for name, value in (("X", c.X_ref), ("U", c.U_ref), ("K", c.K), ("k", c.k), ("chol", c.chol)):
+            self._put(name, i, value)

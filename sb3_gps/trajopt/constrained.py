@@ -1,0 +1,353 @@
+"""Constrained trajectory optimization of constrained guided policy search (thesis §5.4.1, Algorithm 4).
+
+The trajectory distribution ``q(tau)`` of one condition is optimized against the Lagrangian
+
+    L(q) = sum_t E_q[l(x_t, u_t)] - 1/2 log|A_t| + lambda_t E_q(x_t)[KL(pi(u_t | x_t) || q(u_t | x_t))]
+
+with ``q(u_t | x_t) = N(U_t + K_t (x_t ⊖ X_t), A_t)``. The policy enters through its (sample-averaged)
+linearization ``mu_pi(x) ≈ m_t + M_t (x ⊖ X_t)`` and its covariance ``Sigma_pi``.
+
+* **Mean pass** (Algorithm 4 lines 1-10, eqs. 5.9-5.11). With ``A_t`` fixed, the mean-dependent part of
+  ``L`` is the cost plus ``lambda_t / 2 |u_t - mu_pi(x_t)|^2_{A_t^{-1}}``: exactly an iLQG problem with that
+  penalty as an extra cost. Expanding it gives ``Q_uu + lambda A^{-1}``, ``Q_u - lambda A^{-1} m`` and
+  ``Q_ux - lambda A^{-1} M``, i.e. eqs. 5.9 and 5.10, and the value recursion of eq. 5.11. So the mean
+  pass is :class:`~sb3_gps.trajopt.ilqg.ILQG` with :class:`PolicyKLPenalty` as its ``extra_cost``. Its line
+  search evaluates the penalty with the *nonlinear* policy (sample-averaged as below), which is what
+  Algorithm 4 line 10 compares.
+* **Covariance pass** (lines 11-21, eqs. 5.12-5.14): :func:`covariance_pass` re-linearizes around the new
+  mean, propagates the state covariances ``S_t`` forward with the current ``K_t, A_t``, and sweeps backward
+  computing ``K_t`` by eq. 5.13 and ``A_t`` by the CARE of eq. 5.14 (:func:`solve_covariance_care`), a few
+  times per step, then the value Hessian ``2 L_S`` of eq. 5.12. The whole forward/backward sweep is
+  repeated (two passes by default, as the thesis).
+* **Sample-averaged policy terms** (end of §5.4.1, the approximation the thesis used instead of the exact
+  Appendix C gradients): ``m_t`` and ``M_t`` are the averages of ``mu_pi`` and ``d mu_pi / dx`` over states
+  drawn from ``q(x_t)``. :class:`PolicyKLPenalty` holds fixed, zero-mean tangent offsets drawn from the
+  marginals and adds them to whatever mean trajectory it is evaluated on.
+"""
+
+from __future__ import annotations
+
+import logging
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from sb3_gps.costs.base import BaseCost, CostDerivatives, check_trajectory
+from sb3_gps.dynamics.base import Array
+
+logger = logging.getLogger(__name__)
+
+PolicyMean = Callable[[Array], Array]
+"""``mean(X[..., nx]) -> mu[..., nu]``: the policy's mean action at states."""
+PolicyMeanJacobian = Callable[[Array], tuple[Array, Array]]
+"""``mean_and_jacobian(X[N, nx]) -> (mu[N, nu], d mu / d dx [N, nu, ndx])`` in the tangent space."""
+StateAdd = Callable[[Array, Array], Array]
+"""``state_add(x[..., nx], dx[..., ndx]) -> x ⊕ dx``."""
+
+
+# ---------------------------------------------------------------------------------------------- eq. 5.14
+def solve_covariance_care(Q_uu: ArrayLike, M: ArrayLike, lam: ArrayLike) -> Array:
+    """The positive-definite solution ``A`` of eq. 5.14, ``A Q_uu A + (lambda - 1) A - lambda M = 0``.
+
+    The equation is a CARE (``scipy.linalg.solve_continuous_are(a=-(lambda-1)/2 I, b=I, q=lambda M,
+    r=Q_uu^{-1})`` solves it too, which the tests check). With ``Q_uu = L L^T`` and ``Y = L^T A L`` it becomes
+    ``Y^2 + (lambda - 1) Y - lambda N = 0`` with ``N = L^T M L``, so ``Y`` shares ``N``'s eigenvectors and each
+    eigenvalue is the positive root ``y = (-(lambda-1) + sqrt((lambda-1)^2 + 4 lambda n)) / 2``. That closed
+    form is exact, batched over time, and costs one Cholesky and one symmetric eigendecomposition per step.
+    ``lambda = 0`` gives the soft-optimal ``A = Q_uu^{-1}``.
+
+    :param Q_uu: positive-definite action Hessians ``[..., nu, nu]``.
+    :param M: positive-semidefinite ``Sigma_pi + r r^T + (K - M_pi) S (K - M_pi)^T`` ``[..., nu, nu]``.
+    :param lam: non-negative dual variables ``[...]``.
+    :return: ``A[..., nu, nu]``, symmetric positive definite where ``M`` is positive definite or
+        ``lambda < 1``.
+    :raises np.linalg.LinAlgError: if some ``Q_uu`` is not positive definite.
+    """
+    Q = np.asarray(Q_uu, dtype=np.float64)
+    Mm = np.asarray(M, dtype=np.float64)
+    la = np.asarray(lam, dtype=np.float64)[..., None]
+    L = np.linalg.cholesky(0.5 * (Q + np.swapaxes(Q, -1, -2)))
+    N = np.swapaxes(L, -1, -2) @ Mm @ L
+    n, V = np.linalg.eigh(0.5 * (N + np.swapaxes(N, -1, -2)))
+    n = np.maximum(n, 0.0)
+    b = la - 1.0
+    root = np.sqrt(b**2 + 4.0 * la * n)
+    # Positive root without cancellation: for b > 0 use y = 2 lambda n / (b + root).
+    with np.errstate(divide="ignore", invalid="ignore"):
+        y = np.where(b > 0.0, 2.0 * la * n / np.where(b + root > 0.0, b + root, 1.0), 0.5 * (root - b))
+    Y = (V * y[..., None, :]) @ np.swapaxes(V, -1, -2)
+    # A = L^{-T} Y L^{-1}
+    Linv = np.linalg.inv(L)
+    A = np.swapaxes(Linv, -1, -2) @ Y @ Linv
+    return 0.5 * (A + np.swapaxes(A, -1, -2))
+
+
+# ---------------------------------------------------------------------------------------------- the penalty
+class PolicyKLPenalty(BaseCost):
+    """``lambda_t / 2 (u_t - m_t(x_t))^T A_t^{-1} (u_t - m_t(x_t))``: the mean part of the policy constraint.
+
+    ``m_t(x)`` is the policy mean averaged over fixed tangent offsets ``x ⊕ d_ti`` (zero offsets, or none,
+    give the policy at ``x`` itself). Derivatives are Gauss-Newton in the policy (its second derivatives are
+    dropped, as the thesis' linearization does) with the averaged Jacobian ``M_t``::
+
+        l_u = lambda P r,  l_x = -lambda M^T P r,  l_uu = lambda P,  l_ux = -lambda P M,  l_xx = lambda M^T P M
+
+    with ``r = u - m_t(x)`` and ``P = A_t^{-1}``. The final state carries no penalty.
+
+    :param lam: dual variables ``[T]`` (non-negative).
+    :param precision: ``A_t^{-1}`` ``[T, nu, nu]`` (symmetric positive semidefinite).
+    :param mean: the policy mean at states (batched).
+    :param mean_and_jacobian: the policy mean and its tangent-space Jacobian at a flat batch of states.
+    :param state_add: ``x ⊕ dx`` of the dynamics.
+    :param offsets: zero-mean tangent offsets ``[T, M, ndx]`` drawn from ``q(x_t)`` for the sample average,
+        or ``None`` to linearize at the mean itself.
+    :raises ValueError: on inconsistent shapes or negative duals.
+    """
+
+    def __init__(
+        self,
+        lam: ArrayLike,
+        precision: ArrayLike,
+        mean: PolicyMean,
+        mean_and_jacobian: PolicyMeanJacobian,
+        state_add: StateAdd,
+        offsets: ArrayLike | None = None,
+    ) -> None:
+        self.lam = np.asarray(lam, dtype=np.float64)
+        self.precision = np.asarray(precision, dtype=np.float64)
+        if self.lam.ndim != 1 or np.any(self.lam < 0.0) or not np.all(np.isfinite(self.lam)):
+            raise ValueError(f"lam must be a finite non-negative vector [T], got shape {self.lam.shape}")
+        T = self.lam.shape[0]
+        shape = self.precision.shape
+        if len(shape) != 3 or shape[0] != T or shape[1] != shape[2]:
+            raise ValueError(f"precision must have shape [T={T}, nu, nu], got {self.precision.shape}")
+        self.offsets = None if offsets is None else np.asarray(offsets, dtype=np.float64)
+        if self.offsets is not None and (self.offsets.ndim != 3 or self.offsets.shape[0] != T):
+            raise ValueError(f"offsets must have shape [T={T}, M, ndx], got {self.offsets.shape}")
+        self._mean = mean
+        self._mean_and_jacobian = mean_and_jacobian
+        self._state_add = state_add
+        # lambda_t P_t, the weight of the squared residual.
+        self._W = self.lam[:, None, None] * self.precision
+
+    @property
+    def horizon(self) -> int:
+        """Number of penalized steps ``T``."""
+        return int(self.lam.shape[0])
+
+    def _sample_states(self, X: Array) -> Array:
+        """``X_t ⊕ d_ti`` for the first ``T`` states of ``X[..., T + 1, nx]`` -> ``[..., T, M, nx]``."""
+        T = self.horizon
+        Xt = X[..., :T, :]
+        if self.offsets is None:
+            return Xt[..., None, :]
+        M = self.offsets.shape[1]
+        Xb = np.broadcast_to(Xt[..., None, :], Xt.shape[:-1] + (M, Xt.shape[-1]))
+        return np.asarray(self._state_add(Xb, np.broadcast_to(self.offsets, Xb.shape[:-2] + self.offsets.shape[1:])))
+
+    def averaged_mean(self, X: ArrayLike) -> Array:
+        """``m_t`` along (batches of) trajectories: ``X[..., T + 1, nx] -> [..., T, nu]``.
+
+        :param X: states.
+        :return: sample-averaged policy means.
+        """
+        S = self._sample_states(np.asarray(X, dtype=np.float64))
+        return np.mean(np.asarray(self._mean(S), dtype=np.float64), axis=-2)
+
+    def linearization(self, X: ArrayLike) -> tuple[Array, Array]:
+        """``m_t`` and the averaged Jacobian ``M_t`` along one trajectory ``X[T + 1, nx]``.
+
+        :param X: states.
+        :return: ``m[T, nu]`` and ``M[T, nu, ndx]``.
+        """
+        S = self._sample_states(np.asarray(X, dtype=np.float64))
+        T, M_s, nx = S.shape
+        mu, J = self._mean_and_jacobian(S.reshape(T * M_s, nx))
+        mu = np.asarray(mu, dtype=np.float64).reshape(T, M_s, -1)
+        J = np.asarray(J, dtype=np.float64).reshape(T, M_s, mu.shape[-1], -1)
+        return mu.mean(axis=1), J.mean(axis=1)
+
+    def value(self, X: Array, U: Array) -> Array:
+        """Per-step penalties ``[..., T + 1]`` (the last, final-state entry is 0).
+
+        :param X: states ``[..., T + 1, nx]``.
+        :param U: controls ``[..., T, nu]``.
+        :return: the penalties.
+        """
+        X = np.asarray(X, dtype=np.float64)
+        U = np.asarray(U, dtype=np.float64)
+        r = U - self.averaged_mean(X)
+        per_step = 0.5 * np.einsum("...ti,tij,...tj->...t", r, self._W, r)
+        return np.concatenate([per_step, np.zeros(per_step.shape[:-1] + (1,))], axis=-1)
+
+    def evaluate(self, X: Array, U: Array) -> CostDerivatives:
+        """Values and Gauss-Newton derivatives along one trajectory (see the class docstring).
+
+        :param X: states ``[T + 1, nx]``.
+        :param U: controls ``[T, nu]``.
+        :return: the derivatives.
+        """
+        Xa, Ua = check_trajectory(X, U, batched=False)
+        T = self.horizon
+        if Ua.shape[0] != T:
+            raise ValueError(f"PolicyKLPenalty has horizon {T}, got {Ua.shape[0]} controls")
+        m, M = self.linearization(Xa)
+        r = Ua - m
+        W = self._W
+        Wr = np.einsum("tij,tj->ti", W, r)
+        ndx = M.shape[-1]
+        nu = Ua.shape[1]
+        l = np.zeros(T + 1)
+        l[:T] = 0.5 * np.einsum("ti,ti->t", r, Wr)
+        lx = np.zeros((T + 1, ndx))
+        lx[:T] = -np.einsum("tia,ti->ta", M, Wr)
+        lxx = np.zeros((T + 1, ndx, ndx))
+        WM = W @ M
+        lxx[:T] = np.swapaxes(M, 1, 2) @ WM
+        return CostDerivatives(l=l, lx=lx, lu=Wr, lxx=lxx, luu=W.copy(), lux=-WM.reshape(T, nu, ndx))
+
+
+# ---------------------------------------------------------------------------------------------- covariance pass
+@dataclass
+class CovariancePassResult:
+    """Output of :func:`covariance_pass`.
+
+    :param K: feedback gains ``[T, nu, ndx]`` (eq. 5.13).
+    :param cov: conditional action covariances ``A_t`` ``[T, nu, nu]`` (eq. 5.14).
+    :param state_cov: state covariances ``S_t`` ``[T + 1, ndx, ndx]`` under the returned ``K``, ``A``.
+    :param regularized_steps: steps where ``Q_uu`` was not positive definite and was regularized.
+    :param max_change: largest relative change of ``A`` in the last sweep (convergence diagnostic).
+    """
+
+    K: Array
+    cov: Array
+    state_cov: Array
+    regularized_steps: int
+    max_change: float
+
+
+def _propagate_state_cov(Ad: Array, Bd: Array, K: Array, cov: Array, S0: Array) -> Array:
+    """``S_{t+1} = [A B] [[S, S K^T], [K S, K S K^T + A_t]] [A B]^T`` (deterministic dynamics)."""
+    T = K.shape[0]
+    S = np.empty((T + 1,) + S0.shape)
+    S[0] = S0
+    for t in range(T):
+        F = Ad[t] + Bd[t] @ K[t]
+        St = F @ S[t] @ F.T + Bd[t] @ cov[t] @ Bd[t].T
+        S[t + 1] = 0.5 * (St + St.T)
+    return S
+
+
+def covariance_pass(
+    Ad: ArrayLike,
+    Bd: ArrayLike,
+    derivs: CostDerivatives,
+    residual: ArrayLike,
+    M_pi: ArrayLike,
+    policy_cov: ArrayLike,
+    lam: ArrayLike,
+    K_init: ArrayLike,
+    cov_init: ArrayLike,
+    S0: ArrayLike,
+    *,
+    sweeps: int = 2,
+    inner_iterations: int = 5,
+    min_eig: float = 1e-8,
+    tol: float = 1e-6,
+) -> CovariancePassResult:
+    """Update ``K_t`` and ``A_t`` around a fixed mean (Algorithm 4 lines 12-21).
+
+    In each sweep, ``S_t`` is propagated forward with the current ``K``, ``A``; then, backward from ``T``,
+    ``Q = l'' + f'^T V_xx f'`` (with ``V_xx = 2 L_S`` of eq. 5.12 from the step after), and ``K_t`` (eq. 5.13)
+    and ``A_t`` (eq. 5.14) are recomputed from each other ``inner_iterations`` times. ``Q_uu`` that is not
+    positive definite is lifted to ``min_eig`` on its eigenvalues (the CARE needs a positive-definite
+    ``Q_uu``; iLQG's mean pass has its own regularization).
+
+    :param Ad: state Jacobians ``[T, ndx, ndx]`` at the mean.
+    :param Bd: control Jacobians ``[T, ndx, nu]``.
+    :param derivs: the cost's derivatives at the mean (without the policy penalty).
+    :param residual: ``r_t = U_t - m_t``, mean action minus (averaged) policy mean ``[T, nu]``.
+    :param M_pi: averaged policy Jacobians ``[T, nu, ndx]``.
+    :param policy_cov: policy action covariance ``Sigma_pi`` ``[nu, nu]`` or ``[T, nu, nu]``.
+    :param lam: dual variables ``[T]``.
+    :param K_init: current feedback gains ``[T, nu, ndx]`` (they set ``S_t`` in the first sweep).
+    :param cov_init: current ``A_t`` ``[T, nu, nu]``.
+    :param S0: initial state covariance ``[ndx, ndx]``.
+    :param sweeps: forward/backward sweeps (2, the thesis' "about 2 iterations").
+    :param inner_iterations: ``K``/``A`` fixed-point iterations per step (5, the thesis' "about 5").
+    :param min_eig: eigenvalue floor of ``Q_uu`` (default 1e-8).
+    :param tol: stop the inner iterations when ``A`` changes by less than this, relatively (default 1e-6).
+    :return: the new ``K``, ``A`` and the state covariances under them.
+    """
+    Ad_a = np.asarray(Ad, dtype=np.float64)
+    Bd_a = np.asarray(Bd, dtype=np.float64)
+    T, ndx, nu = Bd_a.shape
+    r = np.asarray(residual, dtype=np.float64)
+    Mp = np.asarray(M_pi, dtype=np.float64)
+    Sig = np.broadcast_to(np.asarray(policy_cov, dtype=np.float64), (T, nu, nu))
+    la = np.asarray(lam, dtype=np.float64)
+    K = np.array(K_init, dtype=np.float64)
+    cov = np.array(cov_init, dtype=np.float64)
+    S0_a = np.asarray(S0, dtype=np.float64)
+    mean_term = Sig + r[:, :, None] * r[:, None, :]
+    regularized = 0
+    max_change = 0.0
+    S = _propagate_state_cov(Ad_a, Bd_a, K, cov, S0_a)
+    for _ in range(max(int(sweeps), 1)):
+        regularized = 0
+        max_change = 0.0
+        Vxx = 0.5 * (derivs.lxx[T] + derivs.lxx[T].T)
+        for t in range(T - 1, -1, -1):
+            At, Bt = Ad_a[t], Bd_a[t]
+            VB = Vxx @ Bt
+            Q_xx = derivs.lxx[t] + At.T @ Vxx @ At
+            Q_uu = derivs.luu[t] + Bt.T @ VB
+            Q_ux = derivs.lux[t] + VB.T @ At
+            Q_uu = 0.5 * (Q_uu + Q_uu.T)
+            w, V = np.linalg.eigh(Q_uu)
+            if w[0] < min_eig:
+                regularized += 1
+                Q_uu = (V * np.maximum(w, min_eig)) @ V.T
+            A_t = cov[t]
+            for _ in range(max(int(inner_iterations), 1)):
+                P = np.linalg.inv(A_t)
+                lP = la[t] * P
+                K_t = -np.linalg.solve(Q_uu + lP, Q_ux - lP @ Mp[t])
+                D = K_t - Mp[t]
+                A_new = solve_covariance_care(Q_uu, mean_term[t] + D @ S[t] @ D.T, la[t])
+                change = float(np.linalg.norm(A_new - A_t)) / max(float(np.linalg.norm(A_t)), 1e-300)
+                A_t = A_new
+                if change < tol:
+                    break
+            max_change = max(max_change, change)
+            P = np.linalg.inv(A_t)
+            K_t = -np.linalg.solve(Q_uu + la[t] * P, Q_ux - la[t] * P @ Mp[t])
+            K[t], cov[t] = K_t, A_t
+            D = K_t - Mp[t]
+            Vxx = Q_xx + Q_ux.T @ K_t + K_t.T @ Q_ux + K_t.T @ Q_uu @ K_t + la[t] * D.T @ P @ D
+            Vxx = 0.5 * (Vxx + Vxx.T)
+        S = _propagate_state_cov(Ad_a, Bd_a, K, cov, S0_a)
+    return CovariancePassResult(K=K, cov=cov, state_cov=S, regularized_steps=regularized, max_change=max_change)
+
+
+def gaussian_kl(mean_p: Array, cov_p: Array, mean_q: Array, cov_q: Array) -> Array:
+    """``KL(N(mean_p, cov_p) || N(mean_q, cov_q))``, batched over leading dims.
+
+    :param mean_p: ``[..., d]``.
+    :param cov_p: ``[..., d, d]``.
+    :param mean_q: ``[..., d]``.
+    :param cov_q: ``[..., d, d]``.
+    :return: ``[...]`` (nats).
+    """
+    d = mean_p.shape[-1]
+    lead = np.broadcast_shapes(mean_p.shape[:-1], cov_p.shape[:-2], mean_q.shape[:-1], cov_q.shape[:-2])
+    Lq = np.linalg.cholesky(np.broadcast_to(cov_q, lead + (d, d)))
+    Lp = np.linalg.cholesky(np.broadcast_to(cov_p, lead + (d, d)))
+    diff = np.broadcast_to(mean_q - mean_p, lead + (d,))[..., None]
+    sol = np.linalg.solve(Lq, diff)[..., 0]
+    trace = np.sum(np.linalg.solve(Lq, Lp) ** 2, axis=(-1, -2))
+    logdet_q = 2.0 * np.sum(np.log(np.diagonal(Lq, axis1=-2, axis2=-1)), axis=-1)
+    logdet_p = 2.0 * np.sum(np.log(np.diagonal(Lp, axis1=-2, axis2=-1)), axis=-1)
+    return 0.5 * (trace + np.sum(sol**2, axis=-1) - d + logdet_q - logdet_p)
