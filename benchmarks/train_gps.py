@@ -54,8 +54,7 @@ def main() -> None:
         tensorboard_log=str(out / "tb"),
         verbose=1,
     )
-    per_iteration = args.conditions * (args.samples + 1) * args.horizon
-    model.learn(total_timesteps=args.iterations * per_iteration, tb_log_name=args.algo)
+    model.learn(total_timesteps=args.iterations * model.steps_per_iteration, tb_log_name=args.algo)
     train_s = time.perf_counter() - start
     model.save(out / "model")
     dyn = model.dynamics

@@ -39,7 +39,9 @@ def _model(demos, **kw):
 
 
 def _steps(model, iterations):
-    return iterations * len(model.conditions) * (model.n_samples + 1) * T
+    # One policy rollout and one guiding rollout per condition and iteration.
+    assert model.steps_per_iteration == 2 * len(model.conditions) * T
+    return iterations * model.steps_per_iteration
 
 
 def test_bad_inputs_raise_clear_errors(demos):
@@ -63,8 +65,7 @@ def test_learning_counts_steps_logs_and_improves_the_policy(demos, tmp_path):
     model.set_logger(configure(str(tmp_path), ["csv", "tensorboard"]))
     model.learn(_steps(model, 4), tb_log_name="cgps")
     assert model.iteration == 4
-    # The initial distributions' samples (for the first policy fit) count as sample steps too.
-    assert model.num_timesteps == _steps(model, 4) + len(model.conditions) * model.n_samples * T
+    assert model.num_timesteps == _steps(model, 4)
     # FD perturbations and line searches are simulated too, and counted separately.
     assert model.dynamics.simulated_steps > 10 * model.num_timesteps
     rows = list(csv.DictReader(open(next(tmp_path.rglob("progress.csv")))))

@@ -26,6 +26,11 @@ Departures from the thesis, each for a stated reason:
   the policy matches.
 * The dual step is scaled per time step by nothing but ``eta``; the thesis gives no value for ``eta``, the
   default 1 was chosen on Hopper.
+* The policy is also fitted at the states of its own latest deterministic rollouts, as long as they stay
+  inside q_i's state marginal (99.9 % Mahalanobis region of ``S_t``), with q_i's conditional mean as the
+  target (``train_on_policy_states``). The thesis trains on samples of q only; on Hopper-v5 that policy
+  drifts off the gait: small fitting errors compound in its own rollouts, at states q's samples never
+  cover. The extra points are where the policy actually goes, labelled by the same local feedback law.
 * Policy inputs are standardized with the first samples' observation mean and std (a fixed affine layer in
   the policy), which the thesis does not mention; L-BFGS on raw MuJoCo observations converges poorly.
 """
@@ -37,6 +42,7 @@ import time
 from typing import Any
 
 import numpy as np
+from scipy.stats import chi2
 
 from sb3_gps.algos.base import GuidedPolicySearch, IterationTimes
 from sb3_gps.costs.base import Cost, ScaledCost
@@ -75,6 +81,9 @@ class ConstrainedGPS(GuidedPolicySearch):
         condition's initial distribution has this median action standard deviation, as a fraction of half
         the control range (default 0.1).
     :param temperature: cost scale (``cost / temperature``); ``None`` chooses it as above.
+    :param train_on_policy_states: also fit the policy at the states of its own latest rollouts, while they
+        stay inside q_i's state marginal, to q_i's feedback law there (default ``True``; see the module
+        docstring).
     :param kwargs: the shared settings of :class:`~sb3_gps.algos.base.GuidedPolicySearch` (``n_conditions``,
         ``conditions``, ``horizon``, ``cost``, ``demonstrations``, ``n_samples``, ``policy_kwargs``,
         ``tensorboard_log``, ``verbose``, ``seed``, ...).
@@ -95,6 +104,7 @@ class ConstrainedGPS(GuidedPolicySearch):
         covariance_inner_iterations: int = 5,
         initial_action_std: float = 0.1,
         temperature: float | None = None,
+        train_on_policy_states: bool = True,
         **kwargs: Any,
     ) -> None:
         if lambda_init <= 0.0 or dual_step_size < 0.0 or lambda_max < lambda_init:
@@ -117,8 +127,16 @@ class ConstrainedGPS(GuidedPolicySearch):
         self.auto_temperature = temperature is None
         self.duals: list[Array] = []
         self.state_covs: list[Array] = []
-        self.samples: list[tuple[Array, Array]] = []
+        self.samples: list[Array] = []
+        self.policy_states: list[Array] = []
+        self.train_on_policy_states = bool(train_on_policy_states)
         super().__init__(policy, env, temperature=1.0 if temperature is None else temperature, **kwargs)
+
+    @property
+    def steps_per_iteration(self) -> int:
+        """Sample env steps one iteration adds to ``num_timesteps``: a policy rollout and a rollout of q_i per
+        condition (the training states are drawn from q_i's Gaussian marginals, which costs no env steps)."""
+        return 2 * len(self.conditions) * self.horizon
 
     # ------------------------------------------------------------------ helpers
     def _scaled_cost(self) -> Cost:
@@ -147,12 +165,46 @@ class ConstrainedGPS(GuidedPolicySearch):
             z -= z.mean(axis=1, keepdims=True)
         return np.einsum("tij,tmj->tmi", _psd_sqrt(S[:T]), z)
 
-    def _policy_targets(self, i: int, X: Array) -> tuple[Array, Array]:
-        """Observations ``[N*T, nobs]`` and q_i's conditional means ``[N*T, nu]`` at sample states ``X[N, T+1, nx]``."""
+    def _marginal_states(self, i: int) -> Array:
+        """``n_samples`` training states per step from q_i's Gaussian state marginals: ``[N, T, nx]``.
+
+        §5.4.2 trains on ``x_ti ~ q(x_t)``. These are drawn from the Laplace marginals ``N(X_t, S_t)``
+        rather than by rolling ``q_i`` out on the simulator: on contact-rich gaits even 0.5 % action noise
+        makes a 500-step rollout of the linear-Gaussian controller fall (Hopper: 4 of 10), and a fallen
+        sample's targets ``U_t + K_t dx`` are meaningless extrapolations of the local feedback.
+        """
         dyn, q, T = self._dyn(), self.controllers[i], self.horizon
-        Xs = X[:, :T]
+        z = self.rng.standard_normal((self.n_samples, T, dyn.ndx))
+        dx = np.einsum("tij,ntj->nti", _psd_sqrt(self.state_covs[i][:T]), z)
+        return np.asarray(dyn.state_add(np.broadcast_to(q.X_ref[:T], dx.shape[:2] + (dyn.nx,)), dx))
+
+    def _steps_inside_marginal(self, i: int, X: Array) -> int:
+        """How many leading steps of a policy rollout ``X[T + 1, nx]`` stay inside q_i's state marginal.
+
+        Inside means a squared Mahalanobis distance under ``S_t`` (plus a small floor) within the 99.9 %
+        chi-square quantile; the rollout is cut at the first step outside, where q_i's linear feedback stops
+        being a meaningful target.
+        """
+        dyn, q, T = self._dyn(), self.controllers[i], self.horizon
+        if not np.all(np.isfinite(X[:T])):
+            finite = np.all(np.isfinite(X[:T]), axis=1)
+            T = int(np.argmin(finite)) if not finite.all() else T
+        dx = dyn.state_diff(q.X_ref[:T], X[:T])
+        S = self.state_covs[i][:T] + 1e-8 * np.eye(dyn.ndx)
+        m2 = np.einsum("ti,ti->t", dx, np.linalg.solve(S, dx[..., None])[..., 0])
+        outside = np.flatnonzero(m2 > chi2.ppf(0.999, dyn.ndx))
+        return int(outside[0]) if outside.size else T
+
+    def _policy_targets(self, i: int, Xs: Array, steps: int | None = None) -> tuple[Array, Array]:
+        """Observations ``[N*T, nobs]`` and q_i's conditional means ``[N*T, nu]`` at states ``Xs[N, T, nx]``.
+
+        ``steps`` (default ``horizon``) says how many leading steps ``Xs`` covers.
+        """
+        dyn, q = self._dyn(), self.controllers[i]
+        T = self.horizon if steps is None else int(steps)
+        Xs = Xs[:, :T]
         dx = dyn.state_diff(np.broadcast_to(q.X_ref[:T], Xs.shape), Xs)
-        mu_q = q.U_ref[None] + q.k[None] + np.einsum("tij,ntj->nti", q.K, dx)
+        mu_q = q.U_ref[None, :T] + q.k[None, :T] + np.einsum("tij,ntj->nti", q.K[:T], dx)
         obs = dyn.obs(Xs.reshape(-1, dyn.nx))
         return obs, mu_q.reshape(-1, dyn.nu)
 
@@ -186,10 +238,8 @@ class ConstrainedGPS(GuidedPolicySearch):
             m = q.marginals(Ad, Bd, np.zeros(dyn.ndx), np.zeros((dyn.ndx, dyn.ndx)))
             self.state_covs.append(m.dx_cov)
         t1 = time.perf_counter()
-        self.samples = [
-            self._sample(q, x0, self.n_samples) for q, x0 in zip(self.controllers, self.conditions, strict=True)
-        ]
-        self._set_input_normalization(np.concatenate([X[:, :T] for X, _ in self.samples]))
+        self.samples = [self._marginal_states(i) for i in range(len(self.controllers))]
+        self._set_input_normalization(np.concatenate(self.samples))
         self._policy_step()
         self.logger.record("time/initial_trajectories_s", t1 - t0)
         self.logger.record("gps/temperature", self.temperature)
@@ -252,16 +302,21 @@ class ConstrainedGPS(GuidedPolicySearch):
                 self.controllers[i] = new_q
                 self.state_covs[i] = cp.state_cov
             times.trajopt += time.perf_counter() - t0
+            logger.debug(
+                "condition %d: mean pass %d iterations (%s), cost %.4g, %.2fs total",
+                i, len(res.iterations), res.message, res.cost, time.perf_counter() - t0,
+            )
         t0 = time.perf_counter()
-        new_samples = [
-            self._sample(q, x0, self.n_samples) for q, x0 in zip(self.controllers, self.conditions, strict=True)
-        ]
-        bad = [not (np.all(np.isfinite(X)) and np.all(np.isfinite(U))) for X, U in new_samples]
-        for i, is_bad in enumerate(bad):
-            if is_bad:
-                logger.warning("ConstrainedGPS: NaN in the samples of condition %d; reusing its previous samples", i)
+        bad = []
+        for i in range(len(self.controllers)):
+            states = self._marginal_states(i)
+            bad.append(not np.all(np.isfinite(states)))
+            if bad[-1]:
+                logger.warning("ConstrainedGPS: non-finite training states for condition %d; reusing the last", i)
             else:
-                self.samples[i] = new_samples[i]
+                self.samples[i] = states
+        # One real rollout of each q_i, for the guiding-sample cost in the logs.
+        guiding = [self._sample(q, x0, 1) for q, x0 in zip(self.controllers, self.conditions, strict=True)]
         times.sampling = time.perf_counter() - t0
         t0 = time.perf_counter()
         fit = self._policy_step()
@@ -269,15 +324,16 @@ class ConstrainedGPS(GuidedPolicySearch):
         kl = self._dual_step()
         t0 = time.perf_counter()
         Xp, Up = self._policy_rollouts(deterministic=True)
+        self.policy_states = [Xp[i] for i in range(Xp.shape[0])]
         times.sampling += time.perf_counter() - t0
-        self._log_iteration(kl, fit, rejected + sum(bad), regularized, Xp, Up)
+        self._log_iteration(kl, fit, rejected + sum(bad), regularized, Xp, Up, guiding)
         return times
 
     def _policy_step(self) -> tuple[float, float, bool]:
         """§5.4.2: weighted least squares on the mean, closed-form diagonal covariance."""
         obs, targets, weights = [], [], []
         lam_sum, prec_sum = 0.0, np.zeros(self._dyn().nu)
-        for i, (X, _) in enumerate(self.samples):
+        for i, X in enumerate(self.samples):
             o, a = self._policy_targets(i, X)
             q, lam = self.controllers[i], self.duals[i]
             P = np.linalg.inv(q.cov)
@@ -288,6 +344,13 @@ class ConstrainedGPS(GuidedPolicySearch):
             weights.append(np.broadcast_to(W[None], (n,) + W.shape).reshape(-1, *W.shape[1:]))
             lam_sum += float(np.sum(lam))
             prec_sum += np.einsum("t,tjj->j", lam, P)
+            if self.train_on_policy_states and self.policy_states:
+                t_in = self._steps_inside_marginal(i, self.policy_states[i])
+                if t_in > 0:
+                    o_p, a_p = self._policy_targets(i, self.policy_states[i][None, :t_in], steps=t_in)
+                    obs.append(o_p)
+                    targets.append(a_p)
+                    weights.append(W[:t_in])
         Wall = np.concatenate(weights)
         # Scaling the weights does not move the minimizer; normalizing keeps L-BFGS' tolerances meaningful
         # as the duals grow.
@@ -301,7 +364,7 @@ class ConstrainedGPS(GuidedPolicySearch):
         dyn, T = self._dyn(), self.horizon
         Sig = self.policy.action_covariance()
         out = []
-        for i, (X, _) in enumerate(self.samples):
+        for i, X in enumerate(self.samples):
             obs, mu_q = self._policy_targets(i, X)
             n = X.shape[0]
             mu_pi = self.policy.mean_numpy(obs).reshape(n, T, dyn.nu)
@@ -316,11 +379,18 @@ class ConstrainedGPS(GuidedPolicySearch):
         return kl
 
     def _log_iteration(
-        self, kl: list[Array], fit: tuple[float, float, bool], rejected: int, regularized: int, Xp: Array, Up: Array
+        self,
+        kl: list[Array],
+        fit: tuple[float, float, bool],
+        rejected: int,
+        regularized: int,
+        Xp: Array,
+        Up: Array,
+        guiding: list[tuple[Array, Array]],
     ) -> None:
         rec = self.logger.record
         traj_costs = [float(self.trajectory_costs(q.X_ref, q.U_ref)) for q in self.controllers]
-        sample_costs = np.concatenate([self.trajectory_costs(X, U) for X, U in self.samples])
+        sample_costs = np.concatenate([self.trajectory_costs(X, U) for X, U in guiding])
         policy_costs = self.trajectory_costs(Xp, Up)
         lam = np.concatenate(self.duals)
         klc = np.concatenate(kl)
@@ -350,16 +420,19 @@ class ConstrainedGPS(GuidedPolicySearch):
             self._controller_to_store(i, q)
             self._put("lambda", i, self.duals[i])
             self._put("S", i, self.state_covs[i])
-            self._put("sample_X", i, self.samples[i][0])
-            self._put("sample_U", i, self.samples[i][1])
+            self._put("samples", i, self.samples[i])
+            if self.policy_states:
+                self._put("policy_states", i, self.policy_states[i])
 
     def _restore_state(self) -> None:
         n = len(self.conditions)
         self.controllers = [self._controller_from_store(i) for i in range(n)]
         self.duals = [self._get("lambda", i) for i in range(n)]
         self.state_covs = [self._get("S", i) for i in range(n)]
-        self.samples = [(self._get("sample_X", i), self._get("sample_U", i)) for i in range(n)]
+        self.samples = [self._get("samples", i) for i in range(n)]
+        has_policy_states = "c0_policy_states" in self.gps_state
+        self.policy_states = [self._get("policy_states", i) for i in range(n)] if has_policy_states else []
 
     def _excluded_save_params(self) -> list[str]:
         """The duals, covariances and samples travel in :attr:`gps_state` (tensors), not in the pickle."""
-        return [*super()._excluded_save_params(), "duals", "state_covs", "samples"]
+        return [*super()._excluded_save_params(), "duals", "state_covs", "samples", "policy_states"]

@@ -20,6 +20,7 @@ from __future__ import annotations
 
 import logging
 import os
+import threading
 from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from typing import TYPE_CHECKING, Any
@@ -129,6 +130,9 @@ class MujocoDynamics:
         #: Env transitions simulated so far by every method (steps, rollouts, line searches, finite
         #: differences), so that algorithms can report their total simulation effort honestly.
         self.simulated_steps = 0
+        # obs() evaluates the env's own _get_obs on the env's single MjData; feedback policies may call it
+        # from several rollout threads at once.
+        self._obs_lock = threading.Lock()
         self._model_list: list[mujoco.MjModel] = []
 
     # ------------------------------------------------------------------ construction
@@ -567,6 +571,10 @@ class MujocoDynamics:
         """
         x = np.asarray(x, dtype=np.float64)
         self._check_shapes(x)
+        with self._obs_lock:
+            return self._obs_locked(x)
+
+    def _obs_locked(self, x: Array) -> Array:
         unwrapped: Any = self.env.unwrapped
         d = unwrapped.data
         m = self.model
