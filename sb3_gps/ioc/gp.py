@@ -78,6 +78,11 @@ def _kernel_values_to(P: Array, F: Array, lam: Array, beta: float, noise: float)
     return beta * np.exp(-0.5 * (d2 + noise * np.sum(lam)))
 
 
+def _sandwich(F: Array, H: Array, G: Array) -> Array:
+    """``F^T H G`` over leading dims: ``F[..., m, a], H[..., m, m], G[..., m, b] -> [..., a, b]``."""
+    return np.swapaxes(F, -1, -2) @ H @ G
+
+
 def _feature_space_derivatives(kalpha: Array, diff: Array, lam: Array) -> tuple[Array, Array]:
     """Gradient and Hessian of ``c(f) = sum_i alpha_i k_i(f)`` w.r.t. the feature vector.
 
@@ -87,8 +92,10 @@ def _feature_space_derivatives(kalpha: Array, diff: Array, lam: Array) -> tuple[
     :return: ``g[..., m]`` and ``H[..., m, m]``.
     """
     D = diff * lam  # d/df of the exponent's negative
-    g = -np.einsum("...i,...ik->...k", kalpha, D)
-    H = np.einsum("...i,...ik,...il->...kl", kalpha, D, D) - np.sum(kalpha, axis=-1)[..., None, None] * np.diag(lam)
+    # Matrix products rather than einsum: these run for every step of every demo in each likelihood
+    # evaluation, and numpy's multi-operand einsum does not use BLAS.
+    g = -(kalpha[..., None, :] @ D)[..., 0, :]
+    H = np.swapaxes(D * kalpha[..., None], -1, -2) @ D - np.sum(kalpha, axis=-1)[..., None, None] * np.diag(lam)
     return g, H
 
 
@@ -405,13 +412,13 @@ class GPLikelihood:
         exp = CostExpansion(
             lx=np.einsum("ntkd,ntk->ntd", gb.fx, g) + np.einsum("ntkd,k->ntd", lb.fx, w),
             lu=np.einsum("ntkd,ntk->ntd", gb.fu, g[:, :T]) + np.einsum("ntkd,k->ntd", lb.fu, w),
-            lxx=np.einsum("ntka,ntkl,ntlb->ntab", gb.fx, H, gb.fx)
+            lxx=_sandwich(gb.fx, H, gb.fx)
             + np.einsum("ntk,ntkab->ntab", g, gb.fxx)
             + np.einsum("ntkij,k->ntij", lb.fxx, w),
-            luu=np.einsum("ntka,ntkl,ntlb->ntab", gb.fu, H[:, :T], gb.fu)
+            luu=_sandwich(gb.fu, H[:, :T], gb.fu)
             + np.einsum("ntk,ntkab->ntab", g[:, :T], gb.fuu)
             + np.einsum("ntkij,k->ntij", lb.fuu, w),
-            lux=np.einsum("ntka,ntkl,ntlb->ntab", gb.fu, H[:, :T], gb.fx[:, :T])
+            lux=_sandwich(gb.fu, H[:, :T], gb.fx[:, :T])
             + np.einsum("ntk,ntkab->ntab", g[:, :T], gb.fux)
             + np.einsum("ntkij,k->ntij", lb.fux, w),
         )
@@ -512,23 +519,24 @@ class GPLikelihood:
                     ((0, 0), (0, 1), (0, 0)),
                 )
             )
-            H_bar = np.einsum("ntka,ntab,ntlb->ntkl", gb.fx, G.lxx, gb.fx)
-            H_bar[:, :T] += np.einsum("ntka,ntab,ntlb->ntkl", gb.fu, G.luu, gb.fu) + np.einsum(
-                "ntka,ntab,ntlb->ntkl", gb.fu, G.lux, gb.fx[:, :T]
+            H_bar = gb.fx @ G.lxx @ np.swapaxes(gb.fx, -1, -2)
+            H_bar[:, :T] += gb.fu @ G.luu @ np.swapaxes(gb.fu, -1, -2) + gb.fu @ G.lux @ np.swapaxes(
+                gb.fx[:, :T], -1, -2
             )
             H_bar = 0.5 * (H_bar + np.swapaxes(H_bar, -1, -2))
             D = diff * lam  # [N, T+1, n, m]
-            HD = np.einsum("ntkl,ntil->ntik", H_bar, D)
+            HD = D @ H_bar  # H_bar is symmetric: HD[i] = H_bar D_i
             diag_bar = np.einsum("ntkk->ntk", H_bar)
             # e[t, i]: d(IOC) / d(alpha_i k_ti), from g = -sum_i alpha_i k_i D_i and
             # H = sum_i alpha_i k_i (D_i D_i^T - diag(lambda)).
-            e = -np.einsum("ntk,ntik->nti", g_bar, D) + np.sum(D * HD, axis=-1) - (diag_bar @ lam)[..., None]
+            e = -(D @ g_bar[..., None])[..., 0] + np.sum(D * HD, axis=-1) - (diag_bar @ lam)[..., None]
             ka = k * alpha
             a += np.einsum("nti,nti->i", k, e)
             J += float(np.sum(ka * e))
             # lambda enters through k (dk/dlambda_k = -1/2 (diff_k^2 + s2) k) and through D and diag(lambda).
-            g_lam += -0.5 * np.einsum("nti,ntik->k", ka * e, diff**2 + self._noise)
-            g_lam += np.einsum("nti,ntik->k", ka, diff * (2.0 * HD - g_bar[:, :, None, :]))
+            kae = (ka * e).reshape(-1)
+            g_lam += -0.5 * (kae @ (diff**2 + self._noise).reshape(kae.shape[0], -1))
+            g_lam += ka.reshape(-1) @ (diff * (2.0 * HD - g_bar[:, :, None, :])).reshape(kae.shape[0], -1)
             g_lam -= np.einsum("nt,ntk->k", np.sum(ka, axis=-1), diag_bar)
         # alpha = K^{-1} y: d alpha = K^{-1} (dy - dK alpha).
         Ka = K_inv @ a

@@ -589,9 +589,17 @@ class LocalIOC:
             # L-BFGS-B returns its last iterate, which may be a rejected trial point: use the best feasible.
             z = state.best_z.copy()
             hit_boundary = state.infeasible > before_infeasible
-            improved = state.best_f < before_f - 1e-12 * (1.0 + abs(before_f))
-            # Restart only when the run was cut short by the undefined region and still made progress.
-            if not (hit_boundary and improved) or attempt == self.max_restarts:
+            # (Before any feasible point, before_f is +inf and any finite best_f is progress; inf - inf is NaN.)
+            improved = (
+                math.isfinite(state.best_f)
+                if not math.isfinite(before_f)
+                else state.best_f < before_f - 1e-12 * (1.0 + abs(before_f))
+            )
+            # Restart when the run was cut short by the undefined region, or stopped on a small relative
+            # decrease (L-BFGS-B's ftol test, which the undefined region's backtracking trips) without a
+            # small gradient, and it still made progress; a fresh run drops the stale curvature pairs.
+            stalled = hit_boundary or "PGTOL" not in message
+            if not (stalled and improved) or attempt == self.max_restarts:
                 break
             restarts += 1
             logger.debug("IOC: L-BFGS-B restart %d after non-positive-definite trial points", restarts)
