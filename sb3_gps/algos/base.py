@@ -95,8 +95,7 @@ class GuidedPolicySearch(BaseAlgorithm):
     :param n_samples: samples per condition and iteration from each trajectory distribution (default 5).
     :param temperature: cost scale: the trajectory objectives use ``cost / temperature``, so the soft
         trajectory distributions have covariance ``temperature * Q_uu^{-1}`` (default 1).
-    :param initial_refine_iterations: iLQG iterations that adapt the first condition's plan to the other
-        conditions (default 20).
+    :param initial_refine_iterations: soft iLQG iterations from each demonstration (default 20).
     :param policy_fit_iterations: L-BFGS iterations per policy fit (default 100).
     :param policy_kwargs: keyword arguments of the policy (default: float64 parameters, for L-BFGS).
     :param n_threads: simulation threads; ``None`` means the number of cores.
@@ -243,11 +242,11 @@ class GuidedPolicySearch(BaseAlgorithm):
     def _initial_controllers(self) -> list[LinearGaussianController]:
         """Soft-optimal linear-Gaussian distributions around an initial trajectory per condition.
 
-        From demonstrations: soft iLQG started at each demonstration's actions. Otherwise the first
-        condition is planned by MPC + soft iLQG (:class:`~sb3_gps.trajopt.planner.TrajectoryPlanner`); the
-        others start from that plan's *closed-loop* controller run from their own initial state (an
-        open-loop replay drifts off a gait within a few hundred steps) and are refined by soft iLQG. This
-        costs one MPC run instead of one per condition.
+        From demonstrations: soft iLQG started at each demonstration's actions. Otherwise every condition is
+        planned by MPC + soft iLQG (:class:`~sb3_gps.trajopt.planner.TrajectoryPlanner`), a few minutes
+        each on the locomotion envs. (Reusing one condition's plan is not enough: on Hopper-v5 neither its
+        open-loop actions nor its linear feedback, run from another reset state, keep the gait for 500
+        steps, and iLQG cannot recover a fallen start.)
         """
         dyn, cost, T = self._dyn(), self._cost(), self.horizon
         refiner = ILQG(dyn, cost, temperature=self.temperature)
@@ -262,21 +261,8 @@ class GuidedPolicySearch(BaseAlgorithm):
         else:
             planner = TrajectoryPlanner(dyn, cost)
         planner.refiner = refiner
-        first = planner.plan(self.conditions[0], T, planner.default_initial_guess())
-        out.append(first.controller)
-        mean_first = LinearGaussianController(
-            first.controller.X_ref,
-            first.controller.U_ref,
-            first.controller.K,
-            first.controller.k,
-            None,
-            dyn.state_diff,
-            dyn.control_bounds,
-        )
-        for x0 in self.conditions[1:]:
-            _, U0 = dyn.rollout_feedback(x0, mean_first)
-            res = refiner.solve(x0, U0, max_iter=self.initial_refine_iterations)
-            out.append(self._require_controller(res.controller))
+        for x0 in self.conditions:
+            out.append(planner.plan(x0, T, planner.default_initial_guess()).controller)
         return out
 
     @staticmethod

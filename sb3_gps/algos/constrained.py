@@ -84,6 +84,9 @@ class ConstrainedGPS(GuidedPolicySearch):
     :param train_on_policy_states: also fit the policy at the states of its own latest rollouts, while they
         stay inside q_i's state marginal, to q_i's feedback law there (default ``True``; see the module
         docstring).
+    :param clip_targets: clip the policy's targets (and the KL's q means) to the control bounds, where the
+        simulator clamps actions anyway (default ``False``: it did not help on Hopper-v5, and the Swimmer-v5
+        result in the notes was obtained without it).
     :param kwargs: the shared settings of :class:`~sb3_gps.algos.base.GuidedPolicySearch` (``n_conditions``,
         ``conditions``, ``horizon``, ``cost``, ``demonstrations``, ``n_samples``, ``policy_kwargs``,
         ``tensorboard_log``, ``verbose``, ``seed``, ...).
@@ -105,6 +108,7 @@ class ConstrainedGPS(GuidedPolicySearch):
         initial_action_std: float = 0.1,
         temperature: float | None = None,
         train_on_policy_states: bool = True,
+        clip_targets: bool = False,
         **kwargs: Any,
     ) -> None:
         if lambda_init <= 0.0 or dual_step_size < 0.0 or lambda_max < lambda_init:
@@ -130,6 +134,7 @@ class ConstrainedGPS(GuidedPolicySearch):
         self.samples: list[Array] = []
         self.policy_states: list[Array] = []
         self.train_on_policy_states = bool(train_on_policy_states)
+        self.clip_targets = bool(clip_targets)
         super().__init__(policy, env, temperature=1.0 if temperature is None else temperature, **kwargs)
 
     @property
@@ -205,6 +210,10 @@ class ConstrainedGPS(GuidedPolicySearch):
         Xs = Xs[:, :T]
         dx = dyn.state_diff(np.broadcast_to(q.X_ref[:T], Xs.shape), Xs)
         mu_q = q.U_ref[None, :T] + q.k[None, :T] + np.einsum("tij,ntj->nti", q.K[:T], dx)
+        if self.clip_targets and dyn.control_bounds is not None:
+            # The simulator clamps every action to ctrlrange; fitting the unclamped feedback extrapolation
+            # (|K dx| reaches several times the range) spends the policy's capacity on actions never applied.
+            mu_q = np.clip(mu_q, dyn.control_bounds[0], dyn.control_bounds[1])
         obs = dyn.obs(Xs.reshape(-1, dyn.nx))
         return obs, mu_q.reshape(-1, dyn.nu)
 
