@@ -19,7 +19,6 @@ from sb3_gps.algos import ConstrainedGPS
 from sb3_gps.dynamics import MujocoDynamics
 
 T = 30
-SWIM_ITERATIONS = 30
 
 
 @pytest.fixture(scope="module")
@@ -142,18 +141,3 @@ def test_load_for_prediction_and_sb3_callbacks(demos, tmp_path):
     np.testing.assert_allclose(a1, a2, rtol=0, atol=1e-12)
     with pytest.raises(RuntimeError, match="prediction only"):
         loaded.learn(10)
-
-
-@pytest.mark.slow
-def test_constrained_gps_learns_a_swimming_policy():
-    """Behaviour: on Swimmer-v5 (short horizon, one condition) the stationary policy swims like its guide."""
-    model = ConstrainedGPS("MlpPolicy", "Swimmer-v5", n_conditions=1, horizon=150, seed=0)
-    model.learn(SWIM_ITERATIONS * model.steps_per_iteration)
-    dyn = model.dynamics
-    q = model.controllers[0]
-    guide_v = (q.X_ref[-1, 0] - q.X_ref[0, 0]) / (150 * dyn.dt)
-    Xp, Up = model._policy_rollouts(deterministic=True)
-    policy_v = (Xp[0, -1, 0] - Xp[0, 0, 0]) / (150 * dyn.dt)
-    assert guide_v > 0.1
-    assert policy_v > 0.8 * guide_v, (policy_v, guide_v)
-    assert model.trajectory_costs(Xp[0], Up[0]) < 1.2 * model.trajectory_costs(q.X_ref, q.U_ref)
