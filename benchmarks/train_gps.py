@@ -7,6 +7,10 @@ Evaluation: deterministic policy episodes from ``--eval-episodes`` held-out rese
 * (b) mean forward velocity over those steps, against the guiding (trajectory-distribution mean) velocity;
 * (c) the stock return over a full 1000-step episode (termination respected).
 
+Also the policy's cost against the guiding distributions' (the thesis' "within 20 %" comparison): the task
+cost of deterministic policy rollouts from the training conditions, and of the trajectory distributions'
+mean trajectories, both over the training horizon.
+
 Run: ``OPENBLAS_NUM_THREADS=1 .venv/bin/python benchmarks/train_gps.py --env Hopper-v5 --iterations 40``.
 Writes TensorBoard logs, ``model.zip`` and ``evaluation.json`` to ``--out`` (default ``runs/gps/<algo>_<env>``).
 """
@@ -24,10 +28,10 @@ import numpy as np
 
 
 def main() -> None:
-    from sb3_gps.algos import ConstrainedGPS
+    from sb3_gps.algos import ConstrainedGPS, VariationalGPS
     from sb3_gps.evaluation import evaluate_policy_episodes
 
-    algos = {"cgps": ConstrainedGPS}
+    algos = {"cgps": ConstrainedGPS, "vgps": VariationalGPS}
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--algo", choices=sorted(algos), default="cgps")
     p.add_argument("--env", default="Hopper-v5")
@@ -58,6 +62,9 @@ def main() -> None:
     train_s = time.perf_counter() - start
     model.save(out / "model")
     dyn = model.dynamics
+    Xp, Up = model._policy_rollouts(deterministic=True)
+    policy_cost = float(np.mean(model.trajectory_costs(Xp, Up)))
+    guiding_cost = float(np.mean([model.trajectory_costs(q.X_ref, q.U_ref) for q in model.controllers]))
     guiding_v = float(np.mean([(q.X_ref[-1, 0] - q.X_ref[0, 0]) / (args.horizon * dyn.dt) for q in model.controllers]))
     episodes = evaluate_policy_episodes(
         lambda o: model.predict(o, deterministic=True)[0],
@@ -79,6 +86,9 @@ def main() -> None:
         "policy_velocity": vel,
         "guiding_velocity": guiding_v,
         "velocity_ratio": vel / guiding_v if guiding_v else float("nan"),
+        "policy_cost_training_conditions": policy_cost,
+        "guiding_cost": guiding_cost,
+        "cost_ratio": policy_cost / guiding_cost if guiding_cost else float("nan"),
         "mean_return_1000": float(np.mean([e.total_reward for e in episodes])),
         "mean_length_1000": float(np.mean([e.length for e in episodes])),
         "episodes": [asdict(e) for e in episodes],

@@ -2,5 +2,7 @@
 
 from sb3_gps.algos.base import GuidedPolicySearch, IterationTimes
 from sb3_gps.algos.constrained import ConstrainedGPS
+from sb3_gps.algos.matching import DistributionMatchingGPS
+from sb3_gps.algos.variational import VariationalGPS
 
-__all__ = ["ConstrainedGPS", "GuidedPolicySearch", "IterationTimes"]
+__all__ = ["ConstrainedGPS", "DistributionMatchingGPS", "GuidedPolicySearch", "IterationTimes", "VariationalGPS"]

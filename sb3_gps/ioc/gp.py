@@ -359,7 +359,22 @@ class GPLikelihood:
         if za.shape != (self.size,):
             raise ValueError(f"expected {self.size} parameters, got shape {za.shape}")
         n, m = self._n, self._m
-        return GPParams(y=za[:n], lam=np.exp(za[n : n + m]), beta=float(np.exp(za[n + m])), weights=za[n + m + 1 :])
+        # A line search may probe log-parameters so large that exp overflows; the result is inf, which
+        # _defined() turns into an undefined objective rather than a warning and a NaN downstream.
+        with np.errstate(over="ignore"):
+            return GPParams(y=za[:n], lam=np.exp(za[n : n + m]), beta=float(np.exp(za[n + m])), weights=za[n + m + 1 :])
+
+    @staticmethod
+    def _defined(p: GPParams) -> bool:
+        """Whether the parameters are finite and the kernel's ARD weights and scale positive."""
+        return bool(
+            np.all(np.isfinite(p.y))
+            and np.all(np.isfinite(p.lam))
+            and np.all(p.lam > 0.0)
+            and math.isfinite(p.beta)
+            and p.beta > 0.0
+            and np.all(np.isfinite(p.weights))
+        )
 
     def initial_point(self, weights: ArrayLike) -> Array:
         """``y = 0``, ``lambda_k = 1 / var(F_k)`` (1 for constant features), ``beta = 1`` and the given weights.
@@ -433,10 +448,12 @@ class GPLikelihood:
             positive definite, both are ``-inf`` where ``K`` is not.
         """
         p = self.unpack(z)
+        if not self._defined(p):
+            return -math.inf, -math.inf
         K = self._kernel(p)
         try:
             cho = cho_factor(K, lower=True)
-        except np.linalg.LinAlgError:
+        except (np.linalg.LinAlgError, ValueError):  # not PD, or not finite (ValueError from check_finite)
             return -math.inf, -math.inf
         alpha = cho_solve(cho, p.y)
         K_inv = cho_solve(cho, np.eye(self._n))
@@ -478,10 +495,12 @@ class GPLikelihood:
         """
         p = self.unpack(z)
         n, m = self._n, self._m
+        if not self._defined(p):
+            return -math.inf, None
         K = self._kernel(p)
         try:
             cho = cho_factor(K, lower=True)
-        except np.linalg.LinAlgError:
+        except (np.linalg.LinAlgError, ValueError):  # not PD, or not finite (ValueError from check_finite)
             return -math.inf, None
         alpha = cho_solve(cho, p.y)
         K_inv = cho_solve(cho, np.eye(n))

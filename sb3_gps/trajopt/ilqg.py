@@ -298,6 +298,9 @@ class ILQGResult:
         regularized ``Q~_uu`` because the unregularized one was not positive definite.
     :param backward: the backward pass behind :attr:`controller` (at the final trajectory); without a
         controller, the last iteration's backward pass (at the trajectory before the last step).
+    :param jacobians: the dynamics Jacobians ``(A[T, ndx, ndx], B[T, ndx, nu])`` at the final trajectory
+        that :attr:`controller` was built from (``None`` without a controller), so that callers propagating
+        its marginals need not linearize again.
     """
 
     X: Array
@@ -312,6 +315,7 @@ class ILQGResult:
     controller_mu: float = 0.0
     controller_cov_regularized: bool = False
     backward: BackwardPassResult | None = field(default=None, repr=False)
+    jacobians: tuple[Array, Array] | None = field(default=None, repr=False)
 
     @property
     def cost(self) -> float:
@@ -949,6 +953,7 @@ class ILQG:
             controller_mu=controller_mu,
             controller_cov_regularized=cov_regularized,
             backward=final_bp,
+            jacobians=(A, B) if controller is not None and A is not None and B is not None else None,
         )
 
     def _soft_controller(

@@ -1,0 +1,361 @@
+"""Machinery of the GPS algorithms whose policy step matches Gaussian trajectory distributions (§5.3, §5.4).
+
+Variational GPS (Algorithm 2) and constrained GPS (Algorithm 3) share one structure:
+
+* one linear-Gaussian trajectory distribution ``q_i(u_t | x_t) = N(U_t + K_t (x_t ⊖ X_t), A_t)`` per condition,
+  with its Laplace state marginals ``q_i(x_t) = N(X_t, S_t)``;
+* a trajectory step that optimizes each ``q_i`` against the cost plus a policy term, with the policy's
+  mean and Jacobian averaged over states drawn from ``q_i(x_t)`` (the sample-averaged policy terms both
+  sections describe);
+* a policy step that fits the policy mean, by weighted least squares, to ``q_i``'s conditional means at
+  training states ``x_ti ~ q_i(x_t)``; only the weights and the covariance update differ.
+
+:class:`DistributionMatchingGPS` owns these pieces; subclasses supply the trajectory step
+(:meth:`~sb3_gps.algos.base.GuidedPolicySearch._train_iteration`), the per-step weights of the fit
+(:meth:`DistributionMatchingGPS._target_weights`) and the policy covariance update
+(:meth:`DistributionMatchingGPS._update_policy_covariance`).
+
+Departures from the thesis shared by both algorithms, each for a stated reason:
+
+* The training states are drawn from the Laplace marginals ``N(X_t, S_t)`` rather than by rolling ``q_i``
+  out on the simulator (:meth:`DistributionMatchingGPS._marginal_states`).
+* With ``train_on_policy_states``, the policy is also fitted at the states of its own latest deterministic
+  rollouts while they stay inside ``q_i``'s state marginal (99.9 % Mahalanobis region of ``S_t``), with
+  ``q_i``'s conditional mean as the target. The thesis trains on samples of q only; on Hopper-v5 that policy
+  drifts off the gait, at states q's samples never cover.
+* Policy inputs are standardized with the first samples' observation mean and std (a fixed affine layer in
+  the policy), which the thesis does not mention; L-BFGS on raw MuJoCo observations converges poorly.
+* With ``temperature=None`` the cost scale is chosen so that the initial distributions have a given
+  action spread (``initial_action_std``); the thesis leaves the scale of the locomotion costs to the user.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from abc import abstractmethod
+from collections.abc import Callable
+from typing import Any
+
+import numpy as np
+from scipy.stats import chi2
+
+from sb3_gps.algos.base import GuidedPolicySearch
+from sb3_gps.costs.base import Cost, ScaledCost
+from sb3_gps.dynamics.base import Array
+from sb3_gps.trajopt.constrained import gaussian_kl
+from sb3_gps.trajopt.controller import LinearGaussianController
+from sb3_gps.trajopt.ilqg import ILQG
+
+logger = logging.getLogger(__name__)
+
+
+def psd_sqrt(S: Array) -> Array:
+    """Symmetric square roots of PSD matrices ``[..., n, n]`` (robust to tiny negative eigenvalues)."""
+    w, V = np.linalg.eigh(0.5 * (S + np.swapaxes(S, -1, -2)))
+    return (V * np.sqrt(np.maximum(w, 0.0))[..., None, :]) @ np.swapaxes(V, -1, -2)
+
+
+class DistributionMatchingGPS(GuidedPolicySearch):
+    """Base of :class:`~sb3_gps.algos.variational.VariationalGPS` and
+    :class:`~sb3_gps.algos.constrained.ConstrainedGPS` (see the module docstring).
+
+    :param policy: ``"MlpPolicy"`` or a GaussianMlpPolicy class.
+    :param env: a Gymnasium MuJoCo env or id.
+    :param trajopt_iterations: iLQG iterations of the trajectory step per GPS iteration (default 3: "a few
+        iterations of the trajectory optimization algorithm").
+    :param policy_samples: states per time step for the sample-averaged policy terms (default 4; 0
+        linearizes the policy at the mean).
+    :param initial_action_std: with ``temperature=None``, the temperature is chosen so that the first
+        condition's initial distribution has this median action standard deviation, as a fraction of half
+        the control range (default 0.1).
+    :param temperature: cost scale (``cost / temperature``); ``None`` chooses it as above.
+    :param train_on_policy_states: also fit the policy at the states of its own latest rollouts, while they
+        stay inside q_i's state marginal, to q_i's feedback law there (default ``True``).
+    :param clip_targets: clip the policy's targets (and the KL's q means) to the control bounds, where the
+        simulator clamps actions anyway (default ``False``).
+    :param kwargs: the shared settings of :class:`~sb3_gps.algos.base.GuidedPolicySearch`.
+    :raises ValueError: on out-of-range settings.
+    """
+
+    def __init__(
+        self,
+        policy: Any,
+        env: Any,
+        *,
+        trajopt_iterations: int = 3,
+        policy_samples: int = 4,
+        initial_action_std: float = 0.1,
+        temperature: float | None = None,
+        train_on_policy_states: bool = True,
+        clip_targets: bool = False,
+        **kwargs: Any,
+    ) -> None:
+        if trajopt_iterations < 1 or policy_samples < 0:
+            raise ValueError(
+                f"need trajopt_iterations >= 1 and policy_samples >= 0, got {trajopt_iterations}, {policy_samples}"
+            )
+        if not 0.0 < initial_action_std:
+            raise ValueError(f"initial_action_std must be positive, got {initial_action_std}")
+        self.trajopt_iterations = int(trajopt_iterations)
+        self.policy_samples = int(policy_samples)
+        self.initial_action_std = float(initial_action_std)
+        self.auto_temperature = temperature is None
+        self.state_covs: list[Array] = []
+        self.samples: list[Array] = []
+        self.policy_states: list[Array] = []
+        self.train_on_policy_states = bool(train_on_policy_states)
+        self.clip_targets = bool(clip_targets)
+        super().__init__(policy, env, temperature=1.0 if temperature is None else temperature, **kwargs)
+
+    @property
+    def steps_per_iteration(self) -> int:
+        """Sample env steps one iteration adds to ``num_timesteps``: a policy rollout and a rollout of q_i per
+        condition (the training states are drawn from q_i's Gaussian marginals, which costs no env steps)."""
+        return 2 * len(self.conditions) * self.horizon
+
+    # ------------------------------------------------------------------ subclass hooks
+    @abstractmethod
+    def _target_weights(self, i: int) -> Array:
+        """The fit's weight matrices ``[T, nu, nu]`` for condition ``i``'s targets at each step."""
+
+    @abstractmethod
+    def _update_policy_covariance(self) -> None:
+        """Set the policy's action covariance after its mean was fitted."""
+
+    def _init_algorithm_state(self) -> None:
+        """Create the algorithm's own state (e.g. duals) before the first policy fit; nothing by default."""
+
+    # ------------------------------------------------------------------ helpers
+    def _scaled_cost(self, factor: float = 1.0) -> Cost:
+        """``factor * cost / temperature`` (ScaledCost: the Cost protocol promises no arithmetic)."""
+        return ScaledCost(self._cost(), factor / self.temperature)
+
+    def _policy_fns(self) -> tuple[Callable[[Array], Array], Callable[[Array], tuple[Array, Array]]]:
+        """The policy mean at states and its mean with the tangent-space Jacobian (for the penalties)."""
+        dyn = self._dyn()
+        pol = self.policy
+
+        def mean(X: Array) -> Array:
+            return pol.mean_numpy(dyn.obs(X))
+
+        def mean_and_jacobian(X: Array) -> tuple[Array, Array]:
+            return pol.mean_and_state_jacobian(dyn, X)
+
+        return mean, mean_and_jacobian
+
+    def _offsets(self, S: Array) -> Array | None:
+        """Zero-mean tangent samples ``[T, M, ndx]`` from ``N(0, S_t)`` for the sample-averaged policy terms."""
+        if self.policy_samples == 0:
+            return None
+        T = self.horizon
+        z = self.rng.standard_normal((T, self.policy_samples, S.shape[-1]))
+        if self.policy_samples > 1:
+            z -= z.mean(axis=1, keepdims=True)
+        return np.einsum("tij,tmj->tmi", psd_sqrt(S[:T]), z)
+
+    def _marginal_states(self, i: int) -> Array:
+        """``n_samples`` training states per step from q_i's Gaussian state marginals: ``[N, T, nx]``.
+
+        The thesis trains on ``x_ti ~ q(x_t)``. These are drawn from the Laplace marginals ``N(X_t, S_t)``
+        rather than by rolling ``q_i`` out on the simulator: on contact-rich gaits even 0.5 % action noise
+        makes a 500-step rollout of the linear-Gaussian controller fall (Hopper: 4 of 10), and a fallen
+        sample's targets ``U_t + K_t dx`` are meaningless extrapolations of the local feedback.
+        """
+        dyn, q, T = self._dyn(), self.controllers[i], self.horizon
+        z = self.rng.standard_normal((self.n_samples, T, dyn.ndx))
+        dx = np.einsum("tij,ntj->nti", psd_sqrt(self.state_covs[i][:T]), z)
+        return np.asarray(dyn.state_add(np.broadcast_to(q.X_ref[:T], dx.shape[:2] + (dyn.nx,)), dx))
+
+    def _state_marginal(self, q: LinearGaussianController, A: Array, B: Array) -> Array:
+        """``S_t [T + 1, ndx, ndx]`` of ``q`` under the dynamics Jacobians ``A, B``, from a known start."""
+        ndx = self._dyn().ndx
+        return q.marginals(A, B, np.zeros(ndx), np.zeros((ndx, ndx))).dx_cov
+
+    def _steps_inside_marginal(self, i: int, X: Array) -> int:
+        """How many leading steps of a policy rollout ``X[T + 1, nx]`` stay inside q_i's state marginal.
+
+        Inside means a squared Mahalanobis distance under ``S_t`` (plus a small floor) within the 99.9 %
+        chi-square quantile; the rollout is cut at the first step outside, where q_i's linear feedback stops
+        being a meaningful target.
+        """
+        dyn, q, T = self._dyn(), self.controllers[i], self.horizon
+        if not np.all(np.isfinite(X[:T])):
+            finite = np.all(np.isfinite(X[:T]), axis=1)
+            T = int(np.argmin(finite)) if not finite.all() else T
+        dx = dyn.state_diff(q.X_ref[:T], X[:T])
+        S = self.state_covs[i][:T] + 1e-8 * np.eye(dyn.ndx)
+        m2 = np.einsum("ti,ti->t", dx, np.linalg.solve(S, dx[..., None])[..., 0])
+        outside = np.flatnonzero(m2 > chi2.ppf(0.999, dyn.ndx))
+        return int(outside[0]) if outside.size else T
+
+    def _policy_targets(self, i: int, Xs: Array, steps: int | None = None) -> tuple[Array, Array]:
+        """Observations ``[N*T, nobs]`` and q_i's conditional means ``[N*T, nu]`` at states ``Xs[N, T, nx]``.
+
+        ``steps`` (default ``horizon``) says how many leading steps ``Xs`` covers.
+        """
+        dyn, q = self._dyn(), self.controllers[i]
+        T = self.horizon if steps is None else int(steps)
+        Xs = Xs[:, :T]
+        dx = dyn.state_diff(np.broadcast_to(q.X_ref[:T], Xs.shape), Xs)
+        mu_q = q.U_ref[None, :T] + q.k[None, :T] + np.einsum("tij,ntj->nti", q.K[:T], dx)
+        if self.clip_targets and dyn.control_bounds is not None:
+            # The simulator clamps every action to ctrlrange; fitting the unclamped feedback extrapolation
+            # (|K dx| reaches several times the range) spends the policy's capacity on actions never applied.
+            mu_q = np.clip(mu_q, dyn.control_bounds[0], dyn.control_bounds[1])
+        obs = dyn.obs(Xs.reshape(-1, dyn.nx))
+        return obs, mu_q.reshape(-1, dyn.nu)
+
+    def _policy_kl(self) -> list[Array]:
+        """Per condition and step: the mean over the training states of KL(pi(u | x) || q_i(u | x)), ``[T]``."""
+        dyn, T = self._dyn(), self.horizon
+        Sig = self.policy.action_covariance()
+        out = []
+        for i, X in enumerate(self.samples):
+            obs, mu_q = self._policy_targets(i, X)
+            n = X.shape[0]
+            mu_pi = self.policy.mean_numpy(obs).reshape(n, T, dyn.nu)
+            kl = gaussian_kl(mu_pi, Sig, mu_q.reshape(n, T, dyn.nu), self.controllers[i].cov[None])
+            out.append(kl.mean(axis=0))
+        return out
+
+    def _policy_residual_rms(self) -> float:
+        """RMS of ``mu_pi(x) - mu_q(x)`` over all training states: how closely the policy matches the q_i."""
+        sq, count = 0.0, 0
+        for i, X in enumerate(self.samples):
+            obs, mu_q = self._policy_targets(i, X)
+            sq += float(np.sum((self.policy.mean_numpy(obs) - mu_q) ** 2))
+            count += mu_q.size
+        return math.sqrt(sq / count)
+
+    # ------------------------------------------------------------------ initialization
+    def _initialize(self) -> None:
+        dyn = self._dyn()
+        t0 = time.perf_counter()
+        controllers = self._initial_controllers()
+        if self.auto_temperature:
+            lo, hi = dyn.control_bounds if dyn.control_bounds is not None else (-np.ones(dyn.nu), np.ones(dyn.nu))
+            half_range = 0.5 * np.where(np.isfinite(hi - lo), hi - lo, 2.0)
+            std = np.sqrt(np.diagonal(controllers[0].cov, axis1=1, axis2=2)) / half_range
+            self.temperature = float((self.initial_action_std / np.median(std)) ** 2) * self.temperature
+            scale = np.sqrt(self.temperature)
+            controllers = [
+                LinearGaussianController(c.X_ref, c.U_ref, c.K, c.k, c.chol * scale, dyn.state_diff, dyn.control_bounds)
+                for c in controllers
+            ]
+            logger.info(
+                "%s: temperature %.3g (median initial action std %.3g of half range)",
+                type(self).__name__,
+                self.temperature,
+                self.initial_action_std,
+            )
+        self.controllers = [self._recenter(c) for c in controllers]
+        cost = self._scaled_cost()
+        solver = ILQG(dyn, cost)
+        self.state_covs = []
+        for q in self.controllers:
+            Ad, Bd, _ = solver.expand(q.X_ref, q.U_ref, cost)
+            self.state_covs.append(self._state_marginal(q, Ad, Bd))
+        t1 = time.perf_counter()
+        self.samples = [self._marginal_states(i) for i in range(len(self.controllers))]
+        self._set_input_normalization(np.concatenate(self.samples))
+        self._init_algorithm_state()
+        self._policy_step()
+        self.logger.record("time/initial_trajectories_s", t1 - t0)
+        self.logger.record("gps/temperature", self.temperature)
+        costs = [float(self.trajectory_costs(q.X_ref, q.U_ref)) for q in self.controllers]
+        self.logger.record("gps/initial_trajectory_cost", float(np.mean(costs)))
+
+    # ------------------------------------------------------------------ shared iteration pieces
+    def _accept_distribution(self, i: int, new_q: LinearGaussianController | None, state_cov: Array | None) -> bool:
+        """Install condition ``i``'s new distribution if it is finite and PD; else keep the old one (warning)."""
+        ok = (
+            new_q is not None
+            and state_cov is not None
+            and all(np.all(np.isfinite(a)) for a in (new_q.X_ref, new_q.U_ref, new_q.K, new_q.cov, state_cov))
+        )
+        if not ok:
+            logger.warning(
+                "%s: condition %d's trajectory update is not finite/PD; kept the old one", type(self).__name__, i
+            )
+            return False
+        assert new_q is not None and state_cov is not None
+        self.controllers[i] = new_q
+        self.state_covs[i] = state_cov
+        return True
+
+    def _resample_training_states(self) -> int:
+        """New training states from every q_i's marginals; returns how many conditions had to keep the old."""
+        bad = 0
+        for i in range(len(self.controllers)):
+            states = self._marginal_states(i)
+            if not np.all(np.isfinite(states)):
+                bad += 1
+                logger.warning(
+                    "%s: non-finite training states for condition %d; reusing the last", type(self).__name__, i
+                )
+            else:
+                self.samples[i] = states
+        return bad
+
+    def _policy_step(self) -> tuple[float, float, bool]:
+        """Weighted least squares of the policy mean onto q_i's conditional means, then its covariance."""
+        obs, targets, weights = [], [], []
+        for i, X in enumerate(self.samples):
+            o, a = self._policy_targets(i, X)
+            W = self._target_weights(i)  # [T, nu, nu]
+            n = X.shape[0]
+            obs.append(o)
+            targets.append(a)
+            weights.append(np.broadcast_to(W[None], (n,) + W.shape).reshape(-1, *W.shape[1:]))
+            if self.train_on_policy_states and self.policy_states:
+                t_in = self._steps_inside_marginal(i, self.policy_states[i])
+                if t_in > 0:
+                    o_p, a_p = self._policy_targets(i, self.policy_states[i][None, :t_in], steps=t_in)
+                    obs.append(o_p)
+                    targets.append(a_p)
+                    weights.append(W[:t_in])
+        Wall = np.concatenate(weights)
+        # Scaling the weights does not move the minimizer; normalizing keeps L-BFGS' tolerances meaningful
+        # as the weights grow.
+        Wall = Wall / np.mean(np.trace(Wall, axis1=1, axis2=2))
+        fit = self._fit_policy_mean(np.concatenate(obs), np.concatenate(targets), Wall)
+        self._update_policy_covariance()
+        return fit
+
+    def _record_costs(self, Xp: Array, guiding: list[tuple[Array, Array]]) -> None:
+        """Log the trajectory-distribution, guiding-sample and policy costs and the policy's velocity."""
+        rec = self.logger.record
+        traj_costs = [float(self.trajectory_costs(q.X_ref, q.U_ref)) for q in self.controllers]
+        sample_costs = np.concatenate([self.trajectory_costs(X, U) for X, U in guiding])
+        rec("gps/trajectory_cost", float(np.mean(traj_costs)))
+        rec("gps/sample_cost", float(np.mean(sample_costs)))
+        rec("gps/policy_std_mean", float(np.mean(self.policy.action_std())))
+        rec("gps/policy_residual_rms", self._policy_residual_rms())
+        if self._dyn().simulated_steps:
+            rec(
+                "gps/policy_forward_velocity",
+                float(np.mean((Xp[:, -1, 0] - Xp[:, 0, 0]) / (self.horizon * self._dyn().dt))),
+            )
+
+    # ------------------------------------------------------------------ persistence
+    def _save_state(self) -> None:
+        for i, q in enumerate(self.controllers):
+            self._controller_to_store(i, q)
+            self._put("S", i, self.state_covs[i])
+            self._put("samples", i, self.samples[i])
+            if self.policy_states:
+                self._put("policy_states", i, self.policy_states[i])
+
+    def _restore_state(self) -> None:
+        n = len(self.conditions)
+        self.controllers = [self._controller_from_store(i) for i in range(n)]
+        self.state_covs = [self._get("S", i) for i in range(n)]
+        self.samples = [self._get("samples", i) for i in range(n)]
+        has_policy_states = "c0_policy_states" in self.gps_state
+        self.policy_states = [self._get("policy_states", i) for i in range(n)] if has_policy_states else []
+
+    def _excluded_save_params(self) -> list[str]:
+        """The covariances and samples travel in :attr:`gps_state` (tensors), not in the pickle."""
+        return [*super()._excluded_save_params(), "state_covs", "samples", "policy_states"]

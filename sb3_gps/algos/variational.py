@@ -1,0 +1,224 @@
+"""Variational guided policy search (thesis §5.3, Algorithm 2).
+
+The policy maximizes ``log p(O | theta)`` of eq. 5.4 by expectation maximization over one Gaussian
+trajectory distribution ``q_i`` per condition:
+
+* **E-step** (§5.3.2, Algorithm 2 line 6): soft DDP on ``alpha_k l(x, u) - log pi_theta(u | x)``. For the
+  Gaussian policy ``-log pi = 1/2 |u - mu_pi(x)|^2_{Sigma_pi^{-1}} + const``, which is
+  :class:`~sb3_gps.trajopt.constrained.PolicyKLPenalty` with unit weight and precision ``Sigma_pi^{-1}``,
+  with the policy's mean and Jacobian averaged over states drawn from the current marginals ``q_i(x_t)``
+  (the averaging §5.3.2 recommends against a jagged ``log pi``). iLQG with that extra cost runs a few
+  iterations from the current mean; its soft-optimal controller ``N(U + K dx, Q_uu^{-1})`` is the new
+  ``q_i``, and its marginals ``(mu_t, Sigma_t)`` are propagated through the same linearization (line 3).
+* **M-step** (§5.3.3, line 4): the bound ``L(q, theta)`` with the action integral analytic for the
+  Gaussian policy::
+
+      L = 1/M sum_i sum_t -1/2 (mu_pi(x_ti) - mu_q(x_ti))^T Sigma_pi^{-1} (...) - 1/2 log|Sigma_pi|
+                           - 1/2 tr(Sigma_pi^{-1} Sigma_q,t) + const,
+
+  at states ``x_ti`` drawn from the marginals. The mean is fitted by L-BFGS (weighted least squares with
+  weights ``Sigma_pi^{-1}``).
+* **Annealing** (line 5): ``alpha_k = exp((K - k)/K log alpha_0 + k/K log alpha_K)`` for ``k <= K``, then
+  ``alpha_K`` (defaults ``alpha_0 = 1``, ``alpha_K = 0.1``, ``K = 50``, as the thesis suggests).
+
+The policy covariance. The thesis' policies have "a fixed covariance" (§5.3.3). Here it is fixed to the
+mean over conditions and steps of the initial distributions' action variances (the diagonal of
+``A_t = Q_uu^{-1}``), set once after the initial fit. ``learn_policy_covariance=True`` instead maximizes the
+bound over a diagonal ``Sigma_pi`` too, ``sigma_j^2 = mean (mu_pi - mu_q)_j^2 + (Sigma_q)_jj``; note that this
+EM fixed point contracts: the E-step's ``Q_uu + Sigma_pi^{-1}`` shrinks ``Sigma_q``, which shrinks
+``Sigma_pi``, which is why the thesis keeps it fixed.
+
+Shared with constrained GPS (:mod:`sb3_gps.algos.matching`): conditions, initial distributions (MPC + soft
+iLQG or demonstrations), training states from the Laplace marginals, the optional fit at the policy's own
+states, input standardization and the automatic temperature.
+"""
+
+from __future__ import annotations
+
+import logging
+import math
+import time
+from typing import Any
+
+import numpy as np
+
+from sb3_gps.algos.base import IterationTimes
+from sb3_gps.algos.matching import DistributionMatchingGPS
+from sb3_gps.dynamics.base import Array
+from sb3_gps.trajopt.constrained import PolicyKLPenalty
+from sb3_gps.trajopt.ilqg import ILQG
+
+logger = logging.getLogger(__name__)
+
+
+class VariationalGPS(DistributionMatchingGPS):
+    """Variational guided policy search (Algorithm 2 of the thesis), as an SB3 algorithm.
+
+    ``model = VariationalGPS("MlpPolicy", "Swimmer-v5", n_conditions=4); model.learn(100_000)``.
+
+    :param policy: ``"MlpPolicy"`` or a GaussianMlpPolicy class.
+    :param env: a Gymnasium MuJoCo env or id.
+    :param alpha_initial: ``alpha_0`` of the annealing schedule (default 1).
+    :param alpha_final: ``alpha_K`` (default 0.1).
+    :param anneal_iterations: ``K``, the iteration at which ``alpha`` reaches ``alpha_final`` (default 50;
+        0 keeps ``alpha_final`` from the first E-step).
+    :param learn_policy_covariance: maximize the bound over a diagonal policy covariance too (default
+        ``False``: fixed, as the thesis; see the module docstring).
+    :param trajopt_iterations: iLQG iterations of each E-step (default 3).
+    :param policy_samples: states per time step for the sample-averaged policy terms (default 4; 0
+        linearizes the policy at the mean).
+    :param initial_action_std: with ``temperature=None``, the temperature is chosen so that the first
+        condition's initial distribution has this median action standard deviation, as a fraction of half
+        the control range (default 0.1).
+    :param temperature: cost scale (``alpha_k * cost / temperature`` is the E-step's ``alpha_k l``);
+        ``None`` chooses it as above.
+    :param train_on_policy_states: also fit the policy at the states of its own latest rollouts, while they
+        stay inside q_i's state marginal (default ``True``; see :mod:`sb3_gps.algos.matching`).
+    :param clip_targets: clip the policy's targets to the control bounds (default ``False``).
+    :param kwargs: the shared settings of :class:`~sb3_gps.algos.base.GuidedPolicySearch` (``n_conditions``,
+        ``conditions``, ``horizon``, ``cost``, ``demonstrations``, ``n_samples``, ``policy_kwargs``,
+        ``tensorboard_log``, ``verbose``, ``seed``, ...).
+    :raises ValueError: on out-of-range settings.
+    """
+
+    def __init__(
+        self,
+        policy: Any,
+        env: Any,
+        *,
+        alpha_initial: float = 1.0,
+        alpha_final: float = 0.1,
+        anneal_iterations: int = 50,
+        learn_policy_covariance: bool = False,
+        trajopt_iterations: int = 3,
+        policy_samples: int = 4,
+        initial_action_std: float = 0.1,
+        temperature: float | None = None,
+        train_on_policy_states: bool = True,
+        clip_targets: bool = False,
+        **kwargs: Any,
+    ) -> None:
+        if not (alpha_initial > 0.0 and alpha_final > 0.0 and math.isfinite(alpha_initial * alpha_final)):
+            raise ValueError(f"alpha_initial and alpha_final must be positive, got {alpha_initial}, {alpha_final}")
+        if anneal_iterations < 0:
+            raise ValueError(f"anneal_iterations must be >= 0, got {anneal_iterations}")
+        self.alpha_initial = float(alpha_initial)
+        self.alpha_final = float(alpha_final)
+        self.anneal_iterations = int(anneal_iterations)
+        self.learn_policy_covariance = bool(learn_policy_covariance)
+        self.policy_covariance_fixed = False
+        super().__init__(
+            policy,
+            env,
+            trajopt_iterations=trajopt_iterations,
+            policy_samples=policy_samples,
+            initial_action_std=initial_action_std,
+            temperature=temperature,
+            train_on_policy_states=train_on_policy_states,
+            clip_targets=clip_targets,
+            **kwargs,
+        )
+
+    def alpha(self, k: int) -> float:
+        """The cost multiplier ``alpha_k`` of E-step ``k`` (1-based; Algorithm 2 line 5).
+
+        :param k: the iteration.
+        :return: ``exp((K - k)/K log alpha_0 + k/K log alpha_K)`` for ``k < K``, else ``alpha_K``.
+        """
+        K = self.anneal_iterations
+        if K == 0 or k >= K:
+            return self.alpha_final
+        f = max(k, 0) / K
+        return float(math.exp((1.0 - f) * math.log(self.alpha_initial) + f * math.log(self.alpha_final)))
+
+    # ------------------------------------------------------------------ hooks of DistributionMatchingGPS
+    def _target_weights(self, i: int) -> Array:
+        """The bound's ``Sigma_pi^{-1}`` at every step (uniform over time: the policy covariance is shared)."""
+        P = np.linalg.inv(self.policy.action_covariance())
+        return np.broadcast_to(P, (self.horizon,) + P.shape)
+
+    def _update_policy_covariance(self) -> None:
+        """Fixed after the initial fit (the thesis), or the bound's diagonal maximizer if learned."""
+        if self.policy_covariance_fixed:
+            return
+        nu = self._dyn().nu
+        var = np.zeros(nu)
+        count = 0
+        for i, q in enumerate(self.controllers):
+            var += np.sum(np.diagonal(q.cov[: self.horizon], axis1=1, axis2=2), axis=0) * self.samples[i].shape[0]
+            count += self.samples[i].shape[0] * self.horizon
+            if self.learn_policy_covariance:
+                obs, mu_q = self._policy_targets(i, self.samples[i])
+                var += np.sum((self.policy.mean_numpy(obs) - mu_q) ** 2, axis=0)
+        self.policy.set_action_std(np.sqrt(var / count))
+        self.policy_covariance_fixed = not self.learn_policy_covariance
+
+    # ------------------------------------------------------------------ one iteration
+    def _train_iteration(self) -> IterationTimes:
+        dyn = self._dyn()
+        times = IterationTimes()
+        alpha = self.alpha(self.iteration + 1)
+        cost = self._scaled_cost(alpha)
+        mean_fn, jac_fn = self._policy_fns()
+        precision = np.broadcast_to(np.linalg.inv(self.policy.action_covariance()), (self.horizon, dyn.nu, dyn.nu))
+        unit = np.ones(self.horizon)
+        rejected = 0
+        for i, x0 in enumerate(self.conditions):
+            t0 = time.perf_counter()
+            q = self.controllers[i]
+            # -log pi(u | x) up to a constant, sample-averaged over the current marginals.
+            neg_log_pi = PolicyKLPenalty(
+                unit, precision, mean_fn, jac_fn, dyn.state_add, self._offsets(self.state_covs[i])
+            )
+            solver = ILQG(dyn, cost)
+            res = solver.solve(x0, q.U_ref, extra_cost=neg_log_pi, max_iter=self.trajopt_iterations)
+            times.fd += res.timing.fd
+            new_q, state_cov = res.controller, None
+            if new_q is not None and res.jacobians is not None:
+                state_cov = self._state_marginal(new_q, *res.jacobians)
+            rejected += not self._accept_distribution(i, new_q, state_cov)
+            times.trajopt += time.perf_counter() - t0
+            logger.debug(
+                "condition %d: E-step %d iterations (%s), objective %.4g, %.2fs",
+                i,
+                len(res.iterations),
+                res.message,
+                res.cost,
+                time.perf_counter() - t0,
+            )
+        t0 = time.perf_counter()
+        bad = self._resample_training_states()
+        # One real rollout of each q_i, for the guiding-sample cost in the logs.
+        guiding = [self._sample(q, x0, 1) for q, x0 in zip(self.controllers, self.conditions, strict=True)]
+        times.sampling = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        fit = self._policy_step()
+        times.policy_fit = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        Xp, Up = self._policy_rollouts(deterministic=True)
+        self.policy_states = [Xp[i] for i in range(Xp.shape[0])]
+        times.sampling += time.perf_counter() - t0
+        self._log_iteration(alpha, fit, rejected + bad, Xp, Up, guiding)
+        return times
+
+    def _log_iteration(
+        self,
+        alpha: float,
+        fit: tuple[float, float, bool],
+        rejected: int,
+        Xp: Array,
+        Up: Array,
+        guiding: list[tuple[Array, Array]],
+    ) -> None:
+        rec = self.logger.record
+        self._record_costs(Xp, guiding)
+        policy_costs = self.trajectory_costs(Xp, Up)
+        klc = np.concatenate(self._policy_kl())
+        rec("gps/alpha", alpha)
+        rec("gps/policy_cost", float(np.mean(policy_costs)))
+        rec("gps/policy_cost_max", float(np.max(policy_costs)))
+        rec("gps/kl_mean", float(np.mean(klc)))
+        rec("gps/kl_max", float(np.max(klc)))
+        rec("gps/policy_fit_loss", fit[1])
+        rec("gps/policy_fit_accepted", int(fit[2]))
+        rec("gps/rejected_updates", rejected)

@@ -1,0 +1,131 @@
+"""VariationalGPS (Algorithm 2): the annealing schedule, the M-step's covariance maximizer, learning, SB3 plumbing.
+
+Short runs (horizon 30, demonstrations instead of MPC) that test the algorithm's pieces and plumbing; the
+learning behaviour on full 500-step tasks is shown by ``benchmarks/train_gps.py --algo vgps``.
+"""
+
+from __future__ import annotations
+
+import csv
+import math
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from scipy.optimize import minimize
+from stable_baselines3.common.logger import configure
+
+from sb3_gps import VariationalGPS
+from sb3_gps.dynamics import MujocoDynamics
+
+T = 30
+
+
+@pytest.fixture(scope="module")
+def demos():
+    dyn = MujocoDynamics.from_env("Hopper-v5", n_threads=1)
+    out = []
+    for seed in (0, 1):
+        x0 = dyn.initial_state(seed=seed)
+        U = 0.1 * np.sin(np.arange(T)[:, None] * 0.3 + np.arange(dyn.nu)[None])
+        out.append((dyn.rollout(x0, U), U))
+    dyn.close()
+    return out
+
+
+def _model(demos, **kw):
+    kw.setdefault("seed", 3)
+    return VariationalGPS("MlpPolicy", "Hopper-v5", horizon=T, demonstrations=demos, n_samples=2, **kw)
+
+
+def _steps(model, iterations):
+    assert model.steps_per_iteration == 2 * len(model.conditions) * T
+    return iterations * model.steps_per_iteration
+
+
+def test_bad_settings_raise_clear_errors():
+    with pytest.raises(ValueError, match="alpha_initial and alpha_final must be positive"):
+        VariationalGPS("MlpPolicy", "Hopper-v5", alpha_final=0.0)
+    with pytest.raises(ValueError, match="anneal_iterations"):
+        VariationalGPS("MlpPolicy", "Hopper-v5", anneal_iterations=-1)
+    with pytest.raises(TypeError, match="not a Gymnasium MuJoCo env"):
+        VariationalGPS("MlpPolicy", "Pendulum-v1")
+    with pytest.raises(ValueError, match="n_conditions"):
+        VariationalGPS("MlpPolicy", "Hopper-v5", n_conditions=0)
+
+
+def test_annealing_schedule_is_algorithm_2_line_5(demos):
+    model = _model(demos, alpha_initial=2.0, alpha_final=0.05, anneal_iterations=40)
+    K = 40
+    for k in (0, 1, 7, 20, 39):
+        expected = math.exp((K - k) / K * math.log(2.0) + k / K * math.log(0.05))
+        assert model.alpha(k) == pytest.approx(expected, rel=1e-12)
+    assert model.alpha(40) == model.alpha(41) == 0.05
+    assert _model(demos, anneal_iterations=0).alpha(1) == 0.1
+
+
+def _bound_covariance_terms(log_var, residuals, action_vars):
+    """-L's sigma-dependent terms, mean over samples and steps (independent of the library's closed form)."""
+    var = np.exp(log_var)
+    return float(np.mean(np.sum(0.5 * (residuals**2 + action_vars) / var + 0.5 * np.log(var), axis=-1)))
+
+
+def test_learned_policy_covariance_maximizes_the_bound(demos):
+    model = _model(demos, learn_policy_covariance=True)
+    model.learn(_steps(model, 1))
+    residuals, action_vars = [], []
+    for i, q in enumerate(model.controllers):
+        obs, mu_q = model._policy_targets(i, model.samples[i])
+        n = model.samples[i].shape[0]
+        residuals.append((model.policy.mean_numpy(obs) - mu_q).reshape(n, T, -1))
+        action_vars.append(np.broadcast_to(np.diagonal(q.cov[:T], axis1=1, axis2=2), residuals[-1].shape))
+    r, v = np.concatenate(residuals), np.concatenate(action_vars)
+    best = minimize(_bound_covariance_terms, np.zeros(r.shape[-1]), args=(r, v), method="BFGS", options={"gtol": 1e-12})
+    np.testing.assert_allclose(model.policy.action_std() ** 2, np.exp(best.x), rtol=1e-5)
+
+
+def test_learning_logs_keeps_the_covariance_and_pulls_the_policy_onto_q(demos, tmp_path):
+    model = _model(demos)
+    model.set_logger(configure(str(tmp_path), ["csv"]))
+    model.learn(_steps(model, 1))
+    std = model.policy.action_std().copy()
+    model.learn(_steps(model, 3), reset_num_timesteps=False)
+    assert model.iteration == 4 and model.num_timesteps == _steps(model, 4)
+    # Fixed covariance, as the thesis: set once by the initial fit.
+    np.testing.assert_array_equal(model.policy.action_std(), std)
+    rows = list(csv.DictReader(open(next(tmp_path.rglob("progress.csv")))))
+    for key in (
+        "gps/alpha",
+        "gps/kl_mean",
+        "gps/policy_residual_rms",
+        "gps/policy_cost",
+        "gps/trajectory_cost",
+        "time/fd_s",
+        "time/sim_steps",
+    ):
+        assert any(r.get(key) for r in rows), key
+    alphas = [float(r["gps/alpha"]) for r in rows if r.get("gps/alpha")]
+    assert alphas == pytest.approx([model.alpha(k) for k in (1, 2, 3, 4)])
+    # KL(pi || q) is dominated by the few steps where q is nearly deterministic; the residual of the
+    # policy mean against q's conditional means at the training states shows the EM pulling them together.
+    res = [float(r["gps/policy_residual_rms"]) for r in rows if r.get("gps/policy_residual_rms")]
+    assert res[-1] < 0.7 * res[0]
+    for q in model.controllers:
+        assert np.all(np.isfinite(q.K))
+        # q's action covariance is Q_uu^{-1} of the cost plus -log pi, whose Hessian alone is Sigma_pi^{-1}.
+        assert np.all(np.linalg.eigvalsh(q.cov) > 0)
+
+
+def test_same_seed_same_results_and_resume_continues_the_same_curve(demos, tmp_path):
+    a = _model(demos)
+    a.learn(_steps(a, 3))
+    b = _model(demos)
+    b.learn(_steps(b, 1))
+    b.save(tmp_path / "part")
+    c = VariationalGPS.load(tmp_path / "part", env=gym.make("Hopper-v5"))
+    assert c.iteration == 1 and c.policy_covariance_fixed
+    c.learn(_steps(c, 2), reset_num_timesteps=False)
+    np.testing.assert_array_equal(c.policy.get_numpy(), a.policy.get_numpy())
+    for i in range(len(demos)):
+        np.testing.assert_array_equal(c.controllers[i].U_ref, a.controllers[i].U_ref)
+        np.testing.assert_array_equal(c.controllers[i].cov, a.controllers[i].cov)
