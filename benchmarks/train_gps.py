@@ -28,10 +28,10 @@ import numpy as np
 
 
 def main() -> None:
-    from sb3_gps.algos import ConstrainedGPS, VariationalGPS
+    from sb3_gps.algos import ISGPS, ConstrainedGPS, VariationalGPS
     from sb3_gps.evaluation import evaluate_policy_episodes
 
-    algos = {"cgps": ConstrainedGPS, "vgps": VariationalGPS}
+    algos = {"cgps": ConstrainedGPS, "isgps": ISGPS, "vgps": VariationalGPS}
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--algo", choices=sorted(algos), default="cgps")
     p.add_argument("--env", default="Hopper-v5")
@@ -58,7 +58,7 @@ def main() -> None:
         tensorboard_log=str(out / "tb"),
         verbose=1,
     )
-    model.learn(total_timesteps=args.iterations * model.steps_per_iteration, tb_log_name=args.algo)
+    model.learn(model.initial_steps + args.iterations * model.steps_per_iteration, tb_log_name=args.algo)
     train_s = time.perf_counter() - start
     model.save(out / "model")
     dyn = model.dynamics

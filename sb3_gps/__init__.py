@@ -7,6 +7,6 @@ try:
 except PackageNotFoundError:  # running from a source tree that was not installed
     __version__ = "0.0.0"
 
-from sb3_gps.algos import ConstrainedGPS, VariationalGPS  # noqa: E402  (after __version__, which it does not need)
+from sb3_gps.algos import ISGPS, ConstrainedGPS, VariationalGPS  # noqa: E402  (after __version__, which it does not need)
 
-__all__ = ["ConstrainedGPS", "VariationalGPS", "__version__"]
+__all__ = ["ISGPS", "ConstrainedGPS", "VariationalGPS", "__version__"]

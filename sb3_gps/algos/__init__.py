@@ -2,7 +2,15 @@
 
 from sb3_gps.algos.base import GuidedPolicySearch, IterationTimes
 from sb3_gps.algos.constrained import ConstrainedGPS
+from sb3_gps.algos.importance import ISGPS
 from sb3_gps.algos.matching import DistributionMatchingGPS
 from sb3_gps.algos.variational import VariationalGPS
 
-__all__ = ["ConstrainedGPS", "DistributionMatchingGPS", "GuidedPolicySearch", "IterationTimes", "VariationalGPS"]
+__all__ = [
+    "ConstrainedGPS",
+    "DistributionMatchingGPS",
+    "GuidedPolicySearch",
+    "ISGPS",
+    "IterationTimes",
+    "VariationalGPS",
+]

@@ -16,6 +16,7 @@ simulated, samples included) so that benchmarks can compare total simulation eff
 from __future__ import annotations
 
 import logging
+import math
 import time
 from abc import abstractmethod
 from collections.abc import Sequence
@@ -264,6 +265,38 @@ class GuidedPolicySearch(BaseAlgorithm):
         for x0 in self.conditions:
             out.append(planner.plan(x0, T, planner.default_initial_guess()).controller)
         return out
+
+    def _calibrate_temperature(
+        self, controllers: list[LinearGaussianController], action_std: float
+    ) -> list[LinearGaussianController]:
+        """Choose :attr:`temperature` so that the first distribution's median action std is ``action_std``
+        (a fraction of half the control range), and rescale every distribution's covariance accordingly.
+
+        The soft-optimal covariance is ``temperature * Q_uu^{-1}``: scaling the temperature by ``s`` scales the
+        Cholesky factors by ``sqrt(s)`` without another backward pass.
+        """
+        dyn = self._dyn()
+        lo, hi = dyn.control_bounds if dyn.control_bounds is not None else (-np.ones(dyn.nu), np.ones(dyn.nu))
+        half_range = 0.5 * np.where(np.isfinite(hi - lo), hi - lo, 2.0)
+        std = np.sqrt(np.diagonal(controllers[0].cov, axis1=1, axis2=2)) / half_range
+        factor = float((action_std / np.median(std)) ** 2)
+        self.temperature *= factor
+        logger.info(
+            "%s: temperature %.3g (median initial action std %.3g of half range)",
+            type(self).__name__,
+            self.temperature,
+            action_std,
+        )
+        scale = math.sqrt(factor)
+        return [
+            LinearGaussianController(c.X_ref, c.U_ref, c.K, c.k, c.chol * scale, dyn.state_diff, dyn.control_bounds)
+            for c in controllers
+        ]
+
+    @property
+    def initial_steps(self) -> int:
+        """Sample env steps the initialization adds to ``num_timesteps`` (0 unless it draws samples)."""
+        return 0
 
     @staticmethod
     def _require_controller(c: LinearGaussianController | None) -> LinearGaussianController:

@@ -235,21 +235,7 @@ class DistributionMatchingGPS(GuidedPolicySearch):
         t0 = time.perf_counter()
         controllers = self._initial_controllers()
         if self.auto_temperature:
-            lo, hi = dyn.control_bounds if dyn.control_bounds is not None else (-np.ones(dyn.nu), np.ones(dyn.nu))
-            half_range = 0.5 * np.where(np.isfinite(hi - lo), hi - lo, 2.0)
-            std = np.sqrt(np.diagonal(controllers[0].cov, axis1=1, axis2=2)) / half_range
-            self.temperature = float((self.initial_action_std / np.median(std)) ** 2) * self.temperature
-            scale = np.sqrt(self.temperature)
-            controllers = [
-                LinearGaussianController(c.X_ref, c.U_ref, c.K, c.k, c.chol * scale, dyn.state_diff, dyn.control_bounds)
-                for c in controllers
-            ]
-            logger.info(
-                "%s: temperature %.3g (median initial action std %.3g of half range)",
-                type(self).__name__,
-                self.temperature,
-                self.initial_action_std,
-            )
+            controllers = self._calibrate_temperature(controllers, self.initial_action_std)
         self.controllers = [self._recenter(c) for c in controllers]
         cost = self._scaled_cost()
         solver = ILQG(dyn, cost)
