@@ -27,6 +27,10 @@ Run (single-threaded BLAS is faster for these small problems)::
     OPENBLAS_NUM_THREADS=1 .venv/bin/python benchmarks/ioc_experiments.py fig45 [--counts 4 8 16 32]
     OPENBLAS_NUM_THREADS=1 .venv/bin/python benchmarks/ioc_experiments.py fig46 [--links 2 4 6 8] [--n-examples 16]
 
+``--settings`` restricts ``fig44``/``fig45`` to some of their panels (to run them as parallel processes), and
+``--resume a/runs.csv b/runs.csv`` keeps the runs of earlier sweeps instead of repeating them: with every run
+already present it only merges the files and redraws the plots and tables.
+
 ``--quick`` swaps in coarse planners and baseline discretizations (for smoke tests only: the losses it
 reports carry a large discretization error).
 """
@@ -165,6 +169,8 @@ class Config:
     out: Path
     quick: bool = False
     links: list[int] = field(default_factory=lambda: [2])
+    settings: list[str] = field(default_factory=list)
+    done: dict[tuple[str, str, int, int, int], Run] = field(default_factory=dict)
 
 
 # ---------------------------------------------------------------------------------------------- pieces
@@ -325,8 +331,14 @@ def sweep(
     # Settings that differ only in the features share their examples: planning them is not free.
     cache: dict[tuple[str, int, int], list[Demo]] = {}
     for setting, kind, features, methods in settings:
+        if cfg.settings and setting not in cfg.settings:
+            continue
         for n in counts:
             for repeat in range(cfg.repeats):
+                todo = [m for m in methods if (m, setting, n_links, n, repeat) not in cfg.done]
+                runs += [cfg.done[m, setting, n_links, n, repeat] for m in methods if m not in todo]
+                if not todo:
+                    continue
                 if (kind, n, repeat) not in cache:
                     # Seeded by (seed, n, repeat) only, so both example kinds see the same starts.
                     start = time.perf_counter()
@@ -334,7 +346,7 @@ def sweep(
                     cache[kind, n, repeat] = make_examples(env, kind, n, rng, planner)
                     logger.info("%d %s examples in %.2fs", n, kind, time.perf_counter() - start)
                 demos = cache[kind, n, repeat]
-                for method in methods:
+                for method in todo:
                     run = Run(cfg.experiment, method, setting, n_links, n, repeat, cfg.seed)
                     runs.append(run_one(run, env, features, demos, evaluator, cfg.quick))
                     write_csv([*earlier, *runs], cfg.out / "runs.csv")
@@ -349,6 +361,29 @@ def write_csv(runs: Sequence[Run], path: Path) -> None:
         writer.writeheader()
         for run in runs:
             writer.writerow(asdict(run))
+
+
+def read_runs(path: Path) -> list[Run]:
+    """The runs of a ``runs.csv`` written by :func:`write_csv`."""
+    out = []
+    with path.open(newline="") as f:
+        for row in csv.DictReader(f):
+            out.append(
+                Run(
+                    experiment=row["experiment"],
+                    method=row["method"],
+                    setting=row["setting"],
+                    n_links=int(row["n_links"]),
+                    n_examples=int(row["n_examples"]),
+                    repeat=int(row["repeat"]),
+                    seed=int(row["seed"]),
+                    cost_loss=float(row["cost_loss"]),
+                    fit_seconds=float(row["fit_seconds"]),
+                    eval_seconds=float(row["eval_seconds"]),
+                    error=row["error"],
+                )
+            )
+    return out
 
 
 def aggregate(runs: Sequence[Run], key: str, x: str, value: str) -> dict[tuple[str, str], dict[int, list[float]]]:
@@ -572,6 +607,17 @@ def build_parser() -> argparse.ArgumentParser:
         p.add_argument("--methods", nargs="+", choices=methods, default=list(methods))
         p.add_argument("--out", type=Path, default=None, help=f"output folder (default {DEFAULT_OUT}/{name}/)")
         p.add_argument("--quick", action="store_true", help="coarse planners and baselines, for smoke tests only")
+        p.add_argument(
+            "--resume",
+            type=Path,
+            nargs="+",
+            default=[],
+            help="runs.csv files of earlier (possibly interrupted) sweeps of the same experiment and seed: their "
+            "runs are kept and not repeated; with every run present this only merges them and redraws the outputs",
+        )
+        if name != "fig46":
+            settings = ["global", "local"] if name == "fig44" else ["grid", "position"]
+            p.add_argument("--settings", nargs="+", choices=settings, default=settings, help="settings to run")
     return parser
 
 
@@ -598,7 +644,15 @@ def parse_config(argv: Sequence[str] | None = None) -> tuple[Config, bool]:
         out=out,
         quick=args.quick,
         links=list(links),
+        settings=list(getattr(args, "settings", [])),
     )
+    for path in args.resume:
+        for run in read_runs(path):
+            if run.experiment != cfg.experiment or run.seed != cfg.seed:
+                parser.error(
+                    f"{path} holds a run of {run.experiment} seed {run.seed}, not {cfg.experiment} seed {cfg.seed}"
+                )
+            cfg.done[run.method, run.setting, run.n_links, run.n_examples, run.repeat] = run
     return cfg, bool(args.verbose)
 
 

@@ -16,21 +16,8 @@ from stable_baselines3.common.logger import configure
 from stable_baselines3.common.monitor import Monitor
 
 from sb3_gps.algos import ConstrainedGPS
-from sb3_gps.dynamics import MujocoDynamics
 
-T = 30
-
-
-@pytest.fixture(scope="module")
-def demos():
-    dyn = MujocoDynamics.from_env("Hopper-v5", n_threads=1)
-    out = []
-    for seed in (0, 1):
-        x0 = dyn.initial_state(seed=seed)
-        U = 0.1 * np.sin(np.arange(T)[:, None] * 0.3 + np.arange(dyn.nu)[None])
-        out.append((dyn.rollout(x0, U), U))
-    dyn.close()
-    return out
+T = 30  # GPS_TEST_HORIZON of conftest.py, which builds the demos
 
 
 def _model(demos, **kw):

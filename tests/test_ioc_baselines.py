@@ -162,6 +162,20 @@ def test_optv_cost_derivatives_match_finite_differences_on_the_arm() -> None:
     assert cost.value(X[None].repeat(2, 0), U).shape == (2, 7)
 
 
+def test_optv_state_cost_of_repeated_states_equals_each_state_alone() -> None:
+    # Value iteration asks for many (state, action) pairs that share states; the cost computes each distinct
+    # state once and must give every row its own state's value.
+    arm = RobotArmEnv(2, horizon=6)
+    rng = np.random.default_rng(2)
+    bases = GaussianValueBases(rng.normal(size=(6, 4)), rng.uniform(0.8, 2.0, size=(6, 4)), arm.state_bounds()[2])
+    cost = OptVCost(arm.dynamics(), bases, rng.normal(size=6), arm.action_grid(3), arm.action_weight)
+    states = rng.normal(size=(5, 4))
+    X = states[rng.integers(5, size=(7, 3))]  # [7, 3, nx] with repeats
+    q = cost.state_cost(X)
+    alone = np.array([[cost.state_cost(x[None])[0] for x in row] for row in X])
+    np.testing.assert_allclose(q, alone, rtol=0, atol=1e-12)
+
+
 def test_optv_likelihood_gradient_and_fit_improve_the_likelihood() -> None:
     optv = OptV(NAV.dynamics(), NAV.action_grid(5), NAV.action_weight, n_bases=9, adapt=False)
     demos = nav_demos()

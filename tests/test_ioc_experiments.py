@@ -51,6 +51,30 @@ def test_every_subcommand_writes_csv_plots_and_table(tmp_path: Path, capsys: pyt
         assert "LocalIOC (linear)" in summary and summary in capsys.readouterr().out
 
 
+@pytest.mark.slow
+def test_parallel_settings_merge_by_resume_without_refitting(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    script = load_script()
+    tiny = ["fig44", "--quick", "--counts", "4", "--repeats", "1", "--eval-states", "4", "--methods", "linear"]
+    parts = {}
+    for setting in ("global", "local"):
+        runs = script.main([*tiny, "--settings", setting, "--out", str(tmp_path / setting)])
+        assert {r.setting for r in runs} == {setting}
+        parts[setting] = runs
+
+    def no_fitting(*_: object) -> object:
+        raise AssertionError("a resumed run was fitted again")
+
+    monkeypatch.setattr(script, "make_learner", no_fitting)
+    csvs = [str(tmp_path / s / "runs.csv") for s in parts]
+    merged = script.main([*tiny, "--resume", *csvs, "--out", str(tmp_path / "merged")])
+    assert [(r.setting, r.cost_loss) for r in merged] == [
+        (r.setting, r.cost_loss) for r in parts["global"] + parts["local"]
+    ]
+    assert (tmp_path / "merged" / "fig44_cost_loss.png").exists()
+    with pytest.raises(SystemExit):
+        script.main(["fig45", "--quick", "--resume", csvs[0], "--out", str(tmp_path / "wrong")])
+
+
 def test_a_failing_fit_is_recorded_not_raised(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     script = load_script()
 

@@ -39,7 +39,7 @@ from typing import Any
 import numpy as np
 
 from sb3_gps.algos.base import IterationTimes
-from sb3_gps.algos.matching import DistributionMatchingGPS
+from sb3_gps.algos.matching import DistributionMatchingGPS, PolicyPhase
 from sb3_gps.dynamics.base import Array
 from sb3_gps.trajopt.constrained import PolicyKLPenalty, covariance_pass
 from sb3_gps.trajopt.controller import LinearGaussianController
@@ -199,20 +199,9 @@ class ConstrainedGPS(DistributionMatchingGPS):
                 res.cost,
                 time.perf_counter() - t0,
             )
-        t0 = time.perf_counter()
-        bad = self._resample_training_states()
-        # One real rollout of each q_i, for the guiding-sample cost in the logs.
-        guiding = [self._sample(q, x0, 1) for q, x0 in zip(self.controllers, self.conditions, strict=True)]
-        times.sampling = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        fit = self._policy_step()
-        times.policy_fit = time.perf_counter() - t0
+        phase = self._sample_and_fit(times)
         kl = self._dual_step()
-        t0 = time.perf_counter()
-        Xp, Up = self._policy_rollouts(deterministic=True)
-        self.policy_states = [Xp[i] for i in range(Xp.shape[0])]
-        times.sampling += time.perf_counter() - t0
-        self._log_iteration(kl, fit, rejected + bad, regularized, Xp, Up, guiding)
+        self._log_iteration(kl, phase, rejected + phase.bad_conditions, regularized)
         return times
 
     def _dual_step(self) -> list[Array]:
@@ -221,31 +210,13 @@ class ConstrainedGPS(DistributionMatchingGPS):
             self.duals[i] = np.clip(self.duals[i] + self.dual_step_size * k, 0.0, self.lambda_max)
         return kl
 
-    def _log_iteration(
-        self,
-        kl: list[Array],
-        fit: tuple[float, float, bool],
-        rejected: int,
-        regularized: int,
-        Xp: Array,
-        Up: Array,
-        guiding: list[tuple[Array, Array]],
-    ) -> None:
+    def _log_iteration(self, kl: list[Array], phase: PolicyPhase, rejected: int, regularized: int) -> None:
         rec = self.logger.record
-        self._record_costs(Xp, guiding)
-        policy_costs = self.trajectory_costs(Xp, Up)
+        self._record_iteration(phase, kl, rejected)
         lam = np.concatenate(self.duals)
-        klc = np.concatenate(kl)
-        rec("gps/policy_cost", float(np.mean(policy_costs)))
-        rec("gps/policy_cost_max", float(np.max(policy_costs)))
-        rec("gps/kl_mean", float(np.mean(klc)))
-        rec("gps/kl_max", float(np.max(klc)))
         rec("gps/lambda_mean", float(np.mean(lam)))
         rec("gps/lambda_min", float(np.min(lam)))
         rec("gps/lambda_max", float(np.max(lam)))
-        rec("gps/policy_fit_loss", fit[1])
-        rec("gps/policy_fit_accepted", int(fit[2]))
-        rec("gps/rejected_updates", rejected)
         rec("gps/qa_regularized_steps", regularized)
 
     # ------------------------------------------------------------------ persistence

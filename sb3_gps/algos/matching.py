@@ -36,12 +36,13 @@ import math
 import time
 from abc import abstractmethod
 from collections.abc import Callable
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 from scipy.stats import chi2
 
-from sb3_gps.algos.base import GuidedPolicySearch
+from sb3_gps.algos.base import GuidedPolicySearch, IterationTimes
 from sb3_gps.costs.base import Cost, ScaledCost
 from sb3_gps.dynamics.base import Array
 from sb3_gps.trajopt.constrained import gaussian_kl
@@ -49,6 +50,24 @@ from sb3_gps.trajopt.controller import LinearGaussianController
 from sb3_gps.trajopt.ilqg import ILQG
 
 logger = logging.getLogger(__name__)
+
+
+@dataclass
+class PolicyPhase:
+    """What :meth:`DistributionMatchingGPS._sample_and_fit` did, for the iteration's logs.
+
+    :param fit: ``(initial loss, final loss, accepted)`` of the policy fit.
+    :param bad_conditions: conditions whose new training states were not finite (old ones kept).
+    :param guiding: one rollout ``(X, U)`` of each ``q_i``.
+    :param X: deterministic policy rollouts from the conditions ``[C, T + 1, nx]``.
+    :param U: their actions ``[C, T, nu]``.
+    """
+
+    fit: tuple[float, float, bool]
+    bad_conditions: int
+    guiding: list[tuple[Array, Array]]
+    X: Array
+    U: Array
 
 
 def psd_sqrt(S: Array) -> Array:
@@ -285,6 +304,23 @@ class DistributionMatchingGPS(GuidedPolicySearch):
                 self.samples[i] = states
         return bad
 
+    def _sample_and_fit(self, times: IterationTimes) -> PolicyPhase:
+        """The iteration's second half after the trajectory step: new training states, one guiding rollout per
+        condition (for the logs), the policy fit, and deterministic policy rollouts (for the logs and the
+        next fit's policy states)."""
+        t0 = time.perf_counter()
+        bad = self._resample_training_states()
+        guiding = [self._sample(q, x0, 1) for q, x0 in zip(self.controllers, self.conditions, strict=True)]
+        times.sampling = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        fit = self._policy_step()
+        times.policy_fit = time.perf_counter() - t0
+        t0 = time.perf_counter()
+        Xp, Up = self._policy_rollouts(deterministic=True)
+        self.policy_states = [Xp[i] for i in range(Xp.shape[0])]
+        times.sampling += time.perf_counter() - t0
+        return PolicyPhase(fit=fit, bad_conditions=bad, guiding=guiding, X=Xp, U=Up)
+
     def _policy_step(self) -> tuple[float, float, bool]:
         """Weighted least squares of the policy mean onto q_i's conditional means, then its covariance."""
         obs, targets, weights = [], [], []
@@ -310,16 +346,27 @@ class DistributionMatchingGPS(GuidedPolicySearch):
         self._update_policy_covariance()
         return fit
 
-    def _record_costs(self, Xp: Array, guiding: list[tuple[Array, Array]]) -> None:
-        """Log the trajectory-distribution, guiding-sample and policy costs and the policy's velocity."""
+    def _record_iteration(self, phase: PolicyPhase, kl: list[Array], rejected: int) -> None:
+        """Log the costs of the trajectory distributions, guiding samples and policy, KL(pi || q), the fit,
+        rejected updates and the policy's velocity."""
         rec = self.logger.record
         traj_costs = [float(self.trajectory_costs(q.X_ref, q.U_ref)) for q in self.controllers]
-        sample_costs = np.concatenate([self.trajectory_costs(X, U) for X, U in guiding])
+        sample_costs = np.concatenate([self.trajectory_costs(X, U) for X, U in phase.guiding])
+        policy_costs = self.trajectory_costs(phase.X, phase.U)
+        klc = np.concatenate(kl)
         rec("gps/trajectory_cost", float(np.mean(traj_costs)))
         rec("gps/sample_cost", float(np.mean(sample_costs)))
+        rec("gps/policy_cost", float(np.mean(policy_costs)))
+        rec("gps/policy_cost_max", float(np.max(policy_costs)))
+        rec("gps/kl_mean", float(np.mean(klc)))
+        rec("gps/kl_max", float(np.max(klc)))
         rec("gps/policy_std_mean", float(np.mean(self.policy.action_std())))
         rec("gps/policy_residual_rms", self._policy_residual_rms())
+        rec("gps/policy_fit_loss", phase.fit[1])
+        rec("gps/policy_fit_accepted", int(phase.fit[2]))
+        rec("gps/rejected_updates", rejected)
         if self._dyn().simulated_steps:
+            Xp = phase.X
             rec(
                 "gps/policy_forward_velocity",
                 float(np.mean((Xp[:, -1, 0] - Xp[:, 0, 0]) / (self.horizon * self._dyn().dt))),

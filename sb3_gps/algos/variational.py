@@ -43,7 +43,7 @@ from typing import Any
 import numpy as np
 
 from sb3_gps.algos.base import IterationTimes
-from sb3_gps.algos.matching import DistributionMatchingGPS
+from sb3_gps.algos.matching import DistributionMatchingGPS, PolicyPhase
 from sb3_gps.dynamics.base import Array
 from sb3_gps.trajopt.constrained import PolicyKLPenalty
 from sb3_gps.trajopt.ilqg import ILQG
@@ -186,39 +186,10 @@ class VariationalGPS(DistributionMatchingGPS):
                 res.cost,
                 time.perf_counter() - t0,
             )
-        t0 = time.perf_counter()
-        bad = self._resample_training_states()
-        # One real rollout of each q_i, for the guiding-sample cost in the logs.
-        guiding = [self._sample(q, x0, 1) for q, x0 in zip(self.controllers, self.conditions, strict=True)]
-        times.sampling = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        fit = self._policy_step()
-        times.policy_fit = time.perf_counter() - t0
-        t0 = time.perf_counter()
-        Xp, Up = self._policy_rollouts(deterministic=True)
-        self.policy_states = [Xp[i] for i in range(Xp.shape[0])]
-        times.sampling += time.perf_counter() - t0
-        self._log_iteration(alpha, fit, rejected + bad, Xp, Up, guiding)
+        phase = self._sample_and_fit(times)
+        self._log_iteration(alpha, phase, rejected + phase.bad_conditions)
         return times
 
-    def _log_iteration(
-        self,
-        alpha: float,
-        fit: tuple[float, float, bool],
-        rejected: int,
-        Xp: Array,
-        Up: Array,
-        guiding: list[tuple[Array, Array]],
-    ) -> None:
-        rec = self.logger.record
-        self._record_costs(Xp, guiding)
-        policy_costs = self.trajectory_costs(Xp, Up)
-        klc = np.concatenate(self._policy_kl())
-        rec("gps/alpha", alpha)
-        rec("gps/policy_cost", float(np.mean(policy_costs)))
-        rec("gps/policy_cost_max", float(np.max(policy_costs)))
-        rec("gps/kl_mean", float(np.mean(klc)))
-        rec("gps/kl_max", float(np.max(klc)))
-        rec("gps/policy_fit_loss", fit[1])
-        rec("gps/policy_fit_accepted", int(fit[2]))
-        rec("gps/rejected_updates", rejected)
+    def _log_iteration(self, alpha: float, phase: PolicyPhase, rejected: int) -> None:
+        self._record_iteration(phase, self._policy_kl(), rejected)
+        self.logger.record("gps/alpha", alpha)

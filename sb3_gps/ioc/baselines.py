@@ -428,7 +428,10 @@ class OptVCost(BaseCost):
         """
         Xa = np.asarray(X, dtype=np.float64)
         batch = Xa.shape[:-1]
-        x = Xa.reshape(-1, Xa.shape[-1])
+        flat = Xa.reshape(-1, Xa.shape[-1])
+        # Value iteration asks for the cost of every (grid state, action) pair, so each state recurs once per
+        # action and step; its soft-min over passive successors is computed once per distinct state.
+        x, inverse = np.unique(flat, axis=0, return_inverse=True)
         out = np.empty(x.shape[0])
         A = self.actions.shape[0]
         # Chunks bound the [chunk A, J] temporaries when value iteration tabulates the cost on a grid.
@@ -440,7 +443,7 @@ class OptVCost(BaseCost):
             )
             vy = (self.bases.values(y.reshape(-1, x.shape[1])) @ self.theta).reshape(xc.shape[0], A)
             out[i : i + chunk] = self.bases.values(xc) @ self.theta + logsumexp(self._log_p - vy, axis=1)
-        return out.reshape(batch)
+        return out[inverse.reshape(-1)].reshape(batch)
 
     def value(self, X: Array, U: Array) -> Array:
         """Per-step costs, batched.
