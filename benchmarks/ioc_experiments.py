@@ -170,7 +170,8 @@ class Config:
     quick: bool = False
     links: list[int] = field(default_factory=lambda: [2])
     settings: list[str] = field(default_factory=list)
-    done: dict[tuple[str, str, int, int, int], Run] = field(default_factory=dict)
+    # Runs of --resume files, by (method, setting, n_links, n_examples, repeat); kept out of the logged repr.
+    done: dict[tuple[str, str, int, int, int], Run] = field(default_factory=dict, repr=False)
 
 
 # ---------------------------------------------------------------------------------------------- pieces

@@ -377,13 +377,20 @@ class GPLikelihood:
         )
 
     def initial_point(self, weights: ArrayLike) -> Array:
-        """``y = 0``, ``lambda_k = 1 / var(F_k)`` (1 for constant features), ``beta = 1`` and the given weights.
+        """``y = 0``, ``lambda_k = 1 / (m var(F_k))`` (``1 / m`` for constant features), ``beta = 1`` and the
+        given weights.
+
+        The ``1 / m`` makes the initial squared distance between two typical inducing points about 2 whatever
+        the number ``m`` of features, so the initial GP correlates neighbouring points. With ``1 / var`` alone
+        it is about ``2 m``: on the 25 grid features of navigation the initial ``K`` is nearly diagonal, and
+        L-BFGS often ended in the degenerate optimum where the sparsity prior has switched off all but one
+        ``lambda_k`` and the GP part vanishes (log-likelihood 187 vs 571 from this start on one example set).
 
         :param weights: initial linear weights ``[K]``.
         :return: the parameter vector.
         """
         var = np.var(self._F, axis=0)
-        lam = np.where(var > 1e-12, 1.0 / np.maximum(var, 1e-12), 1.0)
+        lam = np.where(var > 1e-12, 1.0 / np.maximum(var, 1e-12), 1.0) / self._m
         return np.concatenate([np.zeros(self._n), np.log(lam), [0.0], np.asarray(weights, dtype=np.float64)])
 
     def cost_scale(self, z: ArrayLike) -> float:
