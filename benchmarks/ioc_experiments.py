@@ -27,7 +27,8 @@ Run (single-threaded BLAS is faster for these small problems)::
     OPENBLAS_NUM_THREADS=1 .venv/bin/python benchmarks/ioc_experiments.py fig45 [--counts 4 8 16 32]
     OPENBLAS_NUM_THREADS=1 .venv/bin/python benchmarks/ioc_experiments.py fig46 [--links 2 4 6 8] [--n-examples 16]
 
-``--settings`` restricts ``fig44``/``fig45`` to some of their panels (to run them as parallel processes), and
+``--settings`` restricts ``fig44``/``fig45`` to some of their panels and ``--first-repeat`` skips the first
+repeats (to run one sweep as parallel processes), and
 ``--resume a/runs.csv b/runs.csv`` keeps the runs of earlier sweeps instead of repeating them: with every run
 already present it only merges the files and redraws the plots and tables.
 
@@ -170,6 +171,7 @@ class Config:
     quick: bool = False
     links: list[int] = field(default_factory=lambda: [2])
     settings: list[str] = field(default_factory=list)
+    first_repeat: int = 0
     # Runs of --resume files, by (method, setting, n_links, n_examples, repeat); kept out of the logged repr.
     done: dict[tuple[str, str, int, int, int], Run] = field(default_factory=dict, repr=False)
 
@@ -335,7 +337,7 @@ def sweep(
         if cfg.settings and setting not in cfg.settings:
             continue
         for n in counts:
-            for repeat in range(cfg.repeats):
+            for repeat in range(cfg.first_repeat, cfg.repeats):
                 todo = [m for m in methods if (m, setting, n_links, n, repeat) not in cfg.done]
                 runs += [cfg.done[m, setting, n_links, n, repeat] for m in methods if m not in todo]
                 if not todo:
@@ -603,6 +605,9 @@ def build_parser() -> argparse.ArgumentParser:
         else:
             p.add_argument("--counts", type=int, nargs="+", default=counts, help="numbers of examples")
         p.add_argument("--repeats", type=int, default=8, help="repeats per count (new example starts each)")
+        p.add_argument(
+            "--first-repeat", type=int, default=0, help="skip the repeats before this one (to split a sweep)"
+        )
         p.add_argument("--eval-states", type=int, default=32, help="held-out evaluation states")
         p.add_argument("--seed", type=int, default=0, help="seed of the example starts and planner restarts")
         p.add_argument("--methods", nargs="+", choices=methods, default=list(methods))
@@ -631,6 +636,8 @@ def parse_config(argv: Sequence[str] | None = None) -> tuple[Config, bool]:
     args = parser.parse_args(argv)
     if min(args.counts) < 1 or args.repeats < 1 or args.eval_states < 1:
         parser.error("--counts, --repeats and --eval-states must be positive")
+    if not 0 <= args.first_repeat < args.repeats:
+        parser.error("--first-repeat must be in [0, --repeats)")
     links: list[int] = getattr(args, "links", [2])
     if not all(2 <= n <= 8 for n in links):
         parser.error("--links must be between 2 and 8")
@@ -646,6 +653,7 @@ def parse_config(argv: Sequence[str] | None = None) -> tuple[Config, bool]:
         quick=args.quick,
         links=list(links),
         settings=list(getattr(args, "settings", [])),
+        first_repeat=args.first_repeat,
     )
     for path in args.resume:
         for run in read_runs(path):

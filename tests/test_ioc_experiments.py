@@ -73,6 +73,12 @@ def test_parallel_settings_merge_by_resume_without_refitting(tmp_path: Path, mon
     assert (tmp_path / "merged" / "fig44_cost_loss.png").exists()
     with pytest.raises(SystemExit):
         script.main(["fig45", "--quick", "--resume", csvs[0], "--out", str(tmp_path / "wrong")])
+    # --first-repeat splits the repeats of one panel across processes.
+    split = ["fig44", "--quick", "--counts", "4", "--eval-states", "4", "--methods", "linear", "--settings", "global"]
+    tail = script.main([*split, "--repeats", "2", "--first-repeat", "1", "--out", str(tmp_path / "tail")])
+    assert [(r.setting, r.repeat) for r in tail] == [("global", 1)]
+    with pytest.raises(SystemExit):
+        script.parse_config(["fig44", "--repeats", "2", "--first-repeat", "2"])
 
 
 def test_a_failing_fit_is_recorded_not_raised(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
