@@ -149,6 +149,8 @@ def test_resampling_after_failures_and_ablations(demos):
     s = restart.sample_sets[0]
     starts = s.X[~s.guiding, 0]
     assert not np.allclose(starts, restart.conditions[0])
+    for s, (idx, _) in zip(restart.sample_sets, restart._active_sets(restart.best_theta), strict=True):
+        assert not s.guiding[idx].any()
 
 
 def test_same_seed_same_results_and_resume_continues_the_same_curve(demos, tmp_path):

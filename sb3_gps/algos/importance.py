@@ -177,8 +177,7 @@ class ISGPS(GuidedPolicySearch):
         as above.
     :param kwargs: the shared settings of :class:`~sb3_gps.algos.base.GuidedPolicySearch` (``n_conditions``,
         ``conditions``, ``horizon``, ``cost``, ``demonstrations``, ``n_samples`` (guiding samples per
-        condition), ``policy_kwargs``,
-        ``tensorboard_log``, ``verbose``, ``seed``, ...).
+        condition), ``policy_kwargs``, ``tensorboard_log``, ``verbose``, ``seed``, ...).
     :raises ValueError: on out-of-range settings.
     """
 
@@ -356,11 +355,11 @@ class ISGPS(GuidedPolicySearch):
         for s in self.sample_sets:
             everything = np.arange(s.size)
             log_w = self._log_weights(theta_ref, s, everything)
-            pool = np.flatnonzero(~s.guiding) if self.guided and not self.restart_distribution else everything
-            if not self.guided:
-                pool = np.flatnonzero(~s.guiding)
+            pool = np.flatnonzero(~s.guiding)
             order = pool[np.argsort(-log_w[pool], kind="stable")][: self.max_active_samples]
-            guiding = np.flatnonzero(s.guiding) if self.guided and not self.restart_distribution else np.zeros(0, int)
+            # The ablations keep the guiding samples out of the objective (restart: they only supply states).
+            use_guiding = self.guided and not self.restart_distribution
+            guiding = np.flatnonzero(s.guiding) if use_guiding else np.zeros(0, dtype=np.int64)
             idx = np.unique(np.concatenate([guiding, order]).astype(np.int64))
             out.append((idx, self._log_fused(s, idx)))
         return out
