@@ -358,12 +358,18 @@ def sweep(
 
 # ---------------------------------------------------------------------------------------------- outputs
 def write_csv(runs: Sequence[Run], path: Path) -> None:
-    """Write every run as one CSV row (:data:`CSV_FIELDS`)."""
-    with path.open("w", newline="") as f:
+    """Write every run as one CSV row (:data:`CSV_FIELDS`).
+
+    Written to a temporary file and renamed: the sweep rewrites the file after every fit, and a sweep stopped
+    mid-write must still leave a complete file to ``--resume`` from.
+    """
+    tmp = path.with_name(path.name + ".tmp")
+    with tmp.open("w", newline="") as f:
         writer = csv.DictWriter(f, fieldnames=CSV_FIELDS)
         writer.writeheader()
         for run in runs:
             writer.writerow(asdict(run))
+    tmp.replace(path)
 
 
 def read_runs(path: Path) -> list[Run]:
