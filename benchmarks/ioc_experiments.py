@@ -274,7 +274,10 @@ def run_one(
         cost = make_learner(run.method, env, features, quick)(demos)
         run.fit_seconds = time.perf_counter() - start
         start = time.perf_counter()
-        run.cost_loss = evaluator.evaluate(ChunkedCost(cost)).loss
+        result = evaluator.evaluate(ChunkedCost(cost))
+        run.cost_loss = result.loss
+        if result.scale != 1.0:
+            logger.info("%s planned at %.3g times its learned scale", run.method, result.scale)
         run.eval_seconds = time.perf_counter() - start
     # A sweep of many fits must survive one that fails (IOCOptimizationError, a non-finite learned cost the
     # planner rejects, a singular GP kernel, ...): the failure is a result, recorded in the CSV.
@@ -298,10 +301,17 @@ def run_one(
     return run
 
 
-def make_evaluator(env: TroughPeaksEnv, cfg: Config, planner: Planner) -> CostLossEvaluator:
-    """The evaluator on ``cfg.eval_states`` held-out states (plans the true-optimal paths once, timed)."""
+def make_evaluator(env: TroughPeaksEnv, cfg: Config, planner: Planner, match_scale: bool = False) -> CostLossEvaluator:
+    """The evaluator on ``cfg.eval_states`` held-out states (plans the true-optimal paths once, timed).
+
+    :param env: the task.
+    :param cfg: the options.
+    :param planner: the globally optimal planner.
+    :param match_scale: plan learned costs at the true cost's scale (:class:`~sb3_gps.ioc.CostLossEvaluator`).
+    :return: the evaluator.
+    """
     start = time.perf_counter()
-    evaluator = CostLossEvaluator(env, n_states=cfg.eval_states, planner=planner)
+    evaluator = CostLossEvaluator(env, n_states=cfg.eval_states, planner=planner, match_scale=match_scale)
     logger.info("%r: true-optimal evaluation paths in %.2fs", planner, time.perf_counter() - start)
     return evaluator
 
@@ -565,7 +575,11 @@ def fig46(cfg: Config) -> list[Run]:
     for n_links in cfg.links:
         env = RobotArmEnv(n_links)
         planner = make_planner(env, cfg.quick, cfg.seed)
-        evaluator = make_evaluator(env, cfg, planner)
+        # Arms of more than 2 links are planned by iLQG restarts alone, whose basin depends on the cost's
+        # scale through iLQG's absolute regularization: at 8 links the linear weights come out ~5e7 times the
+        # true ones and the loss of one repeat fell from 2.92 to 0.50 when planned at the true scale.
+        # Fig. 4.4 and 4.5 plan by value iteration first, which is scale-invariant, and do not rescale.
+        evaluator = make_evaluator(env, cfg, planner, match_scale=True)
         settings: list[Setting] = [("grid", "global", "grid", cfg.methods)]
         runs += sweep(cfg, env, settings, cfg.counts[:1], planner, evaluator, earlier=runs)
     for value, label, log_y in (("cost_loss", "cost loss", False), ("fit_seconds", "fit wall time [s]", True)):

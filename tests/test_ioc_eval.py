@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from sb3_gps.envs import CoordinatePoint, PlanarNavigationEnv, RobotArmEnv, TroughPeaksCost, TroughPeaksLayout
-from sb3_gps.ioc.evaluation import CostLossEvaluator, cost_loss, evaluation_states
+from sb3_gps.ioc.evaluation import CostLossEvaluator, control_curvature, cost_loss, evaluation_states
 from sb3_gps.ioc.examples import (
     BestOfPlanner,
     RestartPlanner,
@@ -183,3 +183,22 @@ def test_bad_inputs_raise() -> None:
         evaluation_states(NAV, 0)
     with pytest.raises(ValueError, match="initial_states"):
         CostLossEvaluator(NAV, np.zeros((2, 5)), planner=nav_planner())
+
+
+def test_match_scale_plans_a_rescaled_cost_like_the_original() -> None:
+    # A positive scale leaves a cost's optimal paths unchanged; the evaluator's rescaling must undo it so the
+    # planner (absolute iLQG regularization) sees the true cost's units.
+    arm3 = RobotArmEnv(3, horizon=10)
+    planner = global_planner(arm3, restarts=1)
+    true = arm3.true_cost()
+    evaluator = CostLossEvaluator(arm3, n_states=2, planner=planner, match_scale=True)
+    x0s = evaluator.initial_states
+    # The action penalty w |u|^2 has curvature 2 w in every control direction.
+    assert control_curvature(true, x0s, 10, 3) == pytest.approx(2.0 * arm3.action_weight, rel=1e-12)
+    result = evaluator.evaluate(1e7 * true)
+    assert result.scale == pytest.approx(1e-7, rel=1e-12)
+    assert result.loss == pytest.approx(0.0, abs=1e-9)
+    for (_, U), (_, Uo) in zip(result.learned_paths, evaluator.optimal_paths, strict=True):
+        np.testing.assert_allclose(U, Uo, atol=1e-8)
+    # Without matching, the unscaled path search is what gets scored (scale stays 1).
+    assert CostLossEvaluator(arm3, n_states=2, planner=planner).evaluate(1e7 * true).scale == 1.0

@@ -8,7 +8,13 @@ from sb3_gps.ioc.baselines import (
     OptV,
     OptVCost,
 )
-from sb3_gps.ioc.evaluation import CostLossEvaluator, CostLossResult, cost_loss, evaluation_states
+from sb3_gps.ioc.evaluation import (
+    CostLossEvaluator,
+    CostLossResult,
+    control_curvature,
+    cost_loss,
+    evaluation_states,
+)
 from sb3_gps.ioc.examples import (
     BestOfPlanner,
     IOCTask,
@@ -96,6 +102,7 @@ __all__ = [
     "check_feature_output",
     "cost_loss",
     "evaluate_features",
+    "control_curvature",
     "evaluation_states",
     "expand_cost",
     "feature_labels",

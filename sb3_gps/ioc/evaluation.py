@@ -7,6 +7,12 @@ The loss of a state is the true cost along the learned cost's path minus the tru
 cost's path; :attr:`CostLossResult.loss` is its mean over the states. It is near zero when the learned
 cost induces the true policy and large when its optimal paths visit regions where the true cost is high.
 
+A learned cost is only determined up to a positive scale, which leaves its optimal paths unchanged, but
+iLQG's regularization constants are absolute (``mu_init = 1``, ``mu_max = 1e10``): linear IOC on noise-free
+examples returns weights of order 1e7, and iLQG restarts then search that landscape differently from the true
+cost's. ``match_scale=True`` plans each learned cost rescaled to the true cost's control curvature
+(:func:`control_curvature`), so the planner works in the same units on both.
+
 Being measured on globally optimal paths, the loss judges the learned cost globally, whether the examples
 were globally or locally optimal. It can be slightly negative where the planner misses the true cost's
 global optimum but finds a better path for the learned cost.
@@ -23,7 +29,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike
 
-from sb3_gps.costs.base import Array, Cost
+from sb3_gps.costs.base import Array, Cost, ScaledCost
 from sb3_gps.ioc.examples import Demo, Planner, global_planner, task_of, trajectory_costs
 
 
@@ -47,6 +53,24 @@ class CostLossResult:
     initial_states: Array
     learned_paths: list[Demo]
     optimal_paths: list[Demo]
+    scale: float = 1.0
+
+
+def control_curvature(cost: Cost, initial_states: Array, horizon: int, nu: int) -> float:
+    """Mean control curvature ``trace(l_uu) / nu`` of a cost at the given states with zero controls.
+
+    The unit of a cost for iLQG's regularization, which is added to ``Q_uu``.
+
+    :param cost: the cost.
+    :param initial_states: states ``[n, nx]``; each is held for ``horizon`` steps.
+    :param horizon: steps per evaluated path.
+    :param nu: control size.
+    :return: the mean curvature (may be non-positive for a cost that is not convex in the controls).
+    """
+    X = np.repeat(initial_states[:, None, :], horizon + 1, axis=1)
+    U = np.zeros((len(initial_states), horizon, nu))
+    traces = [np.trace(cost.evaluate(x, u).luu, axis1=1, axis2=2) for x, u in zip(X, U, strict=True)]
+    return float(np.mean(traces)) / nu
 
 
 def evaluation_states(
@@ -77,6 +101,9 @@ class CostLossEvaluator:
     :param n_states: number of evaluation states when drawing them (default 32, as the thesis).
     :param rng: generator or seed for drawing them (see :func:`evaluation_states`).
     :param planner: the globally optimal planner; ``None`` uses :func:`global_planner` with the env's horizon.
+    :param match_scale: plan each learned cost multiplied by the ratio of the true cost's
+        :func:`control_curvature` to its own (see the module docstring; left unscaled where the learned
+        curvature is not positive).
     :raises ValueError: if the states do not match the task's state size or are not finite.
     """
 
@@ -88,6 +115,7 @@ class CostLossEvaluator:
         n_states: int = 32,
         rng: np.random.Generator | int = 4_600_032,
         planner: Planner | None = None,
+        match_scale: bool = False,
     ) -> None:
         self.task = task_of(env)
         nx = self.task.dynamics().nx
@@ -102,6 +130,7 @@ class CostLossEvaluator:
         self.initial_states = X0
         self.planner = global_planner(self.task) if planner is None else planner
         self.true_cost = self.task.true_cost()
+        self.match_scale = bool(match_scale)
         self.optimal_paths = self.planner.plan(self.true_cost, X0)
         self.optimal_path_costs = trajectory_costs(self.true_cost, self.optimal_paths)
 
@@ -111,7 +140,8 @@ class CostLossEvaluator:
         :param cost: the learned cost (any :class:`~sb3_gps.costs.base.Cost`).
         :return: the loss and the paths behind it.
         """
-        paths = self.planner.plan(cost, self.initial_states)
+        scale = self._scale_of(cost) if self.match_scale else 1.0
+        paths = self.planner.plan(cost if scale == 1.0 else ScaledCost(cost, scale), self.initial_states)
         learned = trajectory_costs(self.true_cost, paths)
         losses = learned - self.optimal_path_costs
         return CostLossResult(
@@ -122,7 +152,17 @@ class CostLossEvaluator:
             initial_states=self.initial_states.copy(),
             learned_paths=paths,
             optimal_paths=list(self.optimal_paths),
+            scale=scale,
         )
+
+    def _scale_of(self, cost: Cost) -> float:
+        """The factor that gives ``cost`` the true cost's control curvature (1 if its curvature is not positive)."""
+        dyn = self.task.dynamics()
+        T, nu = self.planner.horizon, dyn.nu
+        learned = control_curvature(cost, self.initial_states, T, nu)
+        if not (np.isfinite(learned) and learned > 0.0):
+            return 1.0
+        return control_curvature(self.true_cost, self.initial_states, T, nu) / learned
 
 
 def cost_loss(
