@@ -46,6 +46,7 @@ import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
+from typing import Any
 
 import matplotlib
 
@@ -461,7 +462,9 @@ def plot_panels(
                 continue
             means = [float(np.mean(series[k])) for k in xs]
             stds = [float(np.std(series[k])) for k in xs]
-            ax.errorbar(xs, means, yerr=stds, marker="o", capsize=3, label=METHOD_LABELS[method])
+            # One colour per method across panels and figures.
+            color = f"C{ALL_METHODS.index(method)}"
+            ax.errorbar(xs, means, yerr=stds, marker="o", capsize=3, color=color, label=METHOD_LABELS[method])
         if log_x:
             ax.set_xscale("log", base=2)
         if log_y:
@@ -472,8 +475,13 @@ def plot_panels(
         ax.set_xlabel(xlabel)
         ax.grid(True, alpha=0.3)
     axes[0][0].set_ylabel(ylabel)
-    if axes[0][-1].get_legend_handles_labels()[0]:  # every run of the panel may have failed
-        axes[0][-1].legend(fontsize="small")
+    # One legend of every method drawn in any panel (panels may show different methods).
+    handles: dict[str, Any] = {}
+    for ax in axes[0]:
+        for handle, label in zip(*ax.get_legend_handles_labels(), strict=True):
+            handles.setdefault(label, handle)
+    if handles:  # every run may have failed
+        axes[0][0].legend(list(handles.values()), list(handles), fontsize="small")
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
