@@ -40,14 +40,27 @@ def main() -> None:
     p.add_argument("--samples", type=int, default=5)
     p.add_argument("--horizon", type=int, default=500)
     p.add_argument("--seed", type=int, default=0)
+    p.add_argument(
+        "--initial-action-std",
+        type=float,
+        default=0.1,
+        help="median action std of the first initial distribution, as a fraction of half the control range "
+        "(sets the temperature)",
+    )
     p.add_argument("--eval-episodes", type=int, default=20)
     p.add_argument("--eval-seed", type=int, default=1000)
     p.add_argument("--out", type=Path, default=None)
+    p.add_argument(
+        "--no-policy-states",
+        action="store_true",
+        help="cgps/vgps: fit the policy at the trajectory distributions' marginal states only",
+    )
     args = p.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
     out = args.out or Path("runs/gps") / f"{args.algo}_{args.env}"
     out.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
+    extra = {"train_on_policy_states": False} if args.no_policy_states else {}
     model = algos[args.algo](
         "MlpPolicy",
         args.env,
@@ -55,8 +68,10 @@ def main() -> None:
         n_samples=args.samples,
         horizon=args.horizon,
         seed=args.seed,
+        initial_action_std=args.initial_action_std,
         tensorboard_log=str(out / "tb"),
         verbose=1,
+        **extra,
     )
     model.learn(model.initial_steps + args.iterations * model.steps_per_iteration, tb_log_name=args.algo)
     train_s = time.perf_counter() - start
