@@ -104,6 +104,12 @@ OPTV_ACTION_LEVELS = 5
 # GP explains them with sharp spurious wells there: the cost loss grew from 0.86 (16 examples) to 5.2 (64).
 # s2 = 2.0 smooths those away (0.78 and 0.078). Chosen from single probe fits on repeat 0's examples.
 GP_INPUT_NOISE_NAVIGATION = 2.0
+# Fig. 4.6 (arms of 2..8 links, grid features) uses s2 = 0.5 instead of the arm's 0.1: with 0.1 the 8-link GP
+# costs came out too flat away from the examples (their own plans from the demo starts scored 0.90 under the
+# learned cost against the demos' 1.72, paths with a quarter of the optimal action cost), a loss of 1.28; a
+# probe fit of 8-link repeat 1 gave 1.91 with 0.1 and 0.014 with 0.5. Fig. 4.5 keeps 0.1: its end-effector
+# position features need it (0.42 against 6.5 with 1.0, 16.3 with 2.0).
+GP_INPUT_NOISE_ARM_LINKS = 0.5
 # Batch rows per Cost.value call in evaluation: value iteration asks for the cost of every (grid state, action)
 # pair at once (1.2M pairs on the 2-link arm), and GPCost.value materializes [rows, 2, inducing, features]
 # differences (45 GiB there); chunks of this many rows keep that near 0.5 GB.
@@ -197,13 +203,17 @@ def make_planner(env: TroughPeaksEnv, quick: bool, seed: int) -> Planner:
     return global_planner(env, restarts=1, seed=seed)
 
 
-def make_learner(method: str, env: TroughPeaksEnv, features: FeatureKind, quick: bool) -> Callable[[list[Demo]], Cost]:
+def make_learner(
+    method: str, env: TroughPeaksEnv, features: FeatureKind, quick: bool, gp_noise: float | None = None
+) -> Callable[[list[Demo]], Cost]:
     """A ``fit(demos) -> Cost`` for one method on one feature set.
 
     :param method: one of :data:`ALL_METHODS`.
     :param env: the task.
     :param features: ``"grid"`` or ``"position"`` (:meth:`~sb3_gps.envs.base.TroughPeaksEnv.ioc_features`).
     :param quick: coarse baseline discretizations.
+    :param gp_noise: the GP kernel's input noise; ``None`` uses the task's (:data:`GP_INPUT_NOISE_NAVIGATION`
+        on navigation, 0.1 on the arm).
     :return: the fitting function.
     :raises ValueError: on an unknown method.
     """
@@ -215,7 +225,9 @@ def make_learner(method: str, env: TroughPeaksEnv, features: FeatureKind, quick:
     if method == "gp":
         # The GP models the state part; the action penalty stays linear, as in §4.5. Looser tolerances than
         # the defaults: the GP objective is costlier and the cost loss does not resolve the last digits.
-        noise = GP_INPUT_NOISE_NAVIGATION if isinstance(env, PlanarNavigationEnv) else 0.1
+        noise = gp_noise
+        if noise is None:
+            noise = GP_INPUT_NOISE_NAVIGATION if isinstance(env, PlanarNavigationEnv) else 0.1
         return LocalIOC(
             dyn, feats[:-1], "gp", linear_features=feats[-1:], min_decrease=0.5, gtol=1e-6, ftol=1e-10, gp_noise=noise
         ).fit
@@ -259,6 +271,7 @@ def run_one(
     demos: list[Demo],
     evaluator: CostLossEvaluator,
     quick: bool,
+    gp_noise: float | None = None,
 ) -> Run:
     """Fit one method on ``demos`` and score it, recording (not raising) failures.
 
@@ -268,11 +281,12 @@ def run_one(
     :param demos: the examples.
     :param evaluator: the cost-loss evaluator of the task.
     :param quick: coarse baseline discretizations.
+    :param gp_noise: the GP's input noise (:func:`make_learner`).
     :return: ``run``.
     """
     start = time.perf_counter()
     try:
-        cost = make_learner(run.method, env, features, quick)(demos)
+        cost = make_learner(run.method, env, features, quick, gp_noise)(demos)
         run.fit_seconds = time.perf_counter() - start
         start = time.perf_counter()
         result = evaluator.evaluate(ChunkedCost(cost))
@@ -325,6 +339,7 @@ def sweep(
     planner: Planner,
     evaluator: CostLossEvaluator,
     earlier: Sequence[Run] = (),
+    gp_noise: float | None = None,
 ) -> list[Run]:
     """All runs of one env: settings x counts x repeats x methods.
 
@@ -338,6 +353,7 @@ def sweep(
     :param planner: the globally optimal planner (examples).
     :param evaluator: the evaluator.
     :param earlier: runs of the same experiment already finished (other envs of :func:`fig46`).
+    :param gp_noise: the GP's input noise (:func:`make_learner`).
     :return: the runs of this call.
     """
     n_links = getattr(env, "n_links", 0)
@@ -362,7 +378,7 @@ def sweep(
                 demos = cache[kind, n, repeat]
                 for method in todo:
                     run = Run(cfg.experiment, method, setting, n_links, n, repeat, cfg.seed)
-                    runs.append(run_one(run, env, features, demos, evaluator, cfg.quick))
+                    runs.append(run_one(run, env, features, demos, evaluator, cfg.quick, gp_noise))
                     write_csv([*earlier, *runs], cfg.out / "runs.csv")
     return runs
 
@@ -589,7 +605,9 @@ def fig46(cfg: Config) -> list[Run]:
         # Fig. 4.4 and 4.5 plan by value iteration first, which is scale-invariant, and do not rescale.
         evaluator = make_evaluator(env, cfg, planner, match_scale=True)
         settings: list[Setting] = [("grid", "global", "grid", cfg.methods)]
-        runs += sweep(cfg, env, settings, cfg.counts[:1], planner, evaluator, earlier=runs)
+        runs += sweep(
+            cfg, env, settings, cfg.counts[:1], planner, evaluator, earlier=runs, gp_noise=GP_INPUT_NOISE_ARM_LINKS
+        )
     for value, label, log_y in (("cost_loss", "cost loss", False), ("fit_seconds", "fit wall time [s]", True)):
         plot_panels(
             runs,
