@@ -131,6 +131,11 @@ class CostLossEvaluator:
         self.planner = global_planner(self.task) if planner is None else planner
         self.true_cost = self.task.true_cost()
         self.match_scale = bool(match_scale)
+        self._nu = self.task.dynamics().nu
+        # Constant per evaluator: every learned cost is matched to the same true-cost curvature.
+        self._true_curvature = (
+            control_curvature(self.true_cost, X0, self.planner.horizon, self._nu) if self.match_scale else 1.0
+        )
         self.optimal_paths = self.planner.plan(self.true_cost, X0)
         self.optimal_path_costs = trajectory_costs(self.true_cost, self.optimal_paths)
 
@@ -157,12 +162,10 @@ class CostLossEvaluator:
 
     def _scale_of(self, cost: Cost) -> float:
         """The factor that gives ``cost`` the true cost's control curvature (1 if its curvature is not positive)."""
-        dyn = self.task.dynamics()
-        T, nu = self.planner.horizon, dyn.nu
-        learned = control_curvature(cost, self.initial_states, T, nu)
+        learned = control_curvature(cost, self.initial_states, self.planner.horizon, self._nu)
         if not (np.isfinite(learned) and learned > 0.0):
             return 1.0
-        return control_curvature(self.true_cost, self.initial_states, T, nu) / learned
+        return self._true_curvature / learned
 
 
 def cost_loss(
