@@ -29,6 +29,7 @@ import numpy as np
 
 def main() -> None:
     from sb3_gps.algos import ISGPS, ConstrainedGPS, VariationalGPS
+    from sb3_gps.callbacks import StopTrainingOnIterations
     from sb3_gps.evaluation import evaluate_policy_episodes
 
     algos = {"cgps": ConstrainedGPS, "isgps": ISGPS, "vgps": VariationalGPS}
@@ -55,12 +56,26 @@ def main() -> None:
         action="store_true",
         help="cgps/vgps: fit the policy at the trajectory distributions' marginal states only",
     )
+    p.add_argument("--dual-step-size", type=float, default=None, help="cgps: eta of eq. 5.8 (default: the class')")
+    p.add_argument(
+        "--policy-action-std",
+        type=float,
+        default=None,
+        help="vgps: fixed policy action std as a fraction of half the control range (default: the class')",
+    )
+    p.add_argument("--alpha-final", type=float, default=None, help="vgps: alpha_K (default: the class')")
     args = p.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
     out = args.out or Path("runs/gps") / f"{args.algo}_{args.env}"
     out.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
-    extra = {"train_on_policy_states": False} if args.no_policy_states else {}
+    extra: dict[str, object] = {"train_on_policy_states": False} if args.no_policy_states else {}
+    if args.dual_step_size is not None:
+        extra["dual_step_size"] = args.dual_step_size
+    if args.alpha_final is not None:
+        extra["alpha_final"] = args.alpha_final
+    if args.policy_action_std is not None:
+        extra["policy_action_std"] = args.policy_action_std
     model = algos[args.algo](
         "MlpPolicy",
         args.env,
@@ -73,7 +88,9 @@ def main() -> None:
         verbose=1,
         **extra,
     )
-    model.learn(model.initial_steps + args.iterations * model.steps_per_iteration, tb_log_name=args.algo)
+    # A generous step budget; the callback stops at the iteration count (ISGPS's resampling draws extra steps).
+    budget = model.initial_steps + 2 * args.iterations * model.steps_per_iteration
+    model.learn(budget, callback=StopTrainingOnIterations(args.iterations), tb_log_name=args.algo)
     train_s = time.perf_counter() - start
     model.save(out / "model")
     dyn = model.dynamics

@@ -218,3 +218,22 @@ def test_covariance_pass_without_duals_is_the_soft_optimal_controller():
         np.testing.assert_allclose(res.cov[t], np.linalg.inv(Quu), rtol=1e-9)
         V = Qxx + Qux.T @ K
         V = 0.5 * (V + V.T)
+
+
+def test_covariance_pass_keeps_A_positive_definite_when_the_care_solution_is_singular():
+    """With lambda >= 1 and a singular M (a collapsed policy covariance, no residual, S0 = 0), eq. 5.14's
+    solution is singular, and inverting it for the next inner iteration used to raise LinAlgError."""
+    A, B, derivs, r, M_pi, _, lam, _ = _lq_problem(seed=11)
+    T, ndx, nu = B.shape
+    Sig = np.diag([1e-3, 0.0])
+    S0 = np.zeros((ndx, ndx))
+    K0 = M_pi.copy()  # K = M_pi makes D S D^T vanish too: M_t = Sigma_pi, singular
+    lam = np.full(T, 10.0)
+    res = covariance_pass(A, B, derivs, np.zeros((T, nu)), M_pi, Sig, lam, K0, np.stack([np.eye(nu)] * T), S0)
+    assert np.all(np.isfinite(res.K)) and np.all(np.isfinite(res.cov))
+    w = np.linalg.eigvalsh(res.cov)
+    assert np.all(w > 0)
+    assert res.regularized_steps > 0
+    # The floor is relative: nothing is lifted on a well-posed problem (checked with regularized_steps == 0
+    # in the stationarity test above), and here only the singular direction is.
+    assert np.all(w[:, -1] / w[:, 0] <= 1.0001e12)

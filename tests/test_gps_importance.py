@@ -14,6 +14,7 @@ from scipy.special import logsumexp
 from stable_baselines3.common.logger import configure
 
 from sb3_gps import ISGPS
+from sb3_gps.callbacks import StopTrainingOnIterations
 
 T = 30  # GPS_TEST_HORIZON of conftest.py, which builds the demos
 
@@ -151,6 +152,20 @@ def test_resampling_after_failures_and_ablations(demos):
     assert not np.allclose(starts, restart.conditions[0])
     for s, (idx, _) in zip(restart.sample_sets, restart._active_sets(restart.best_theta), strict=True):
         assert not s.guiding[idx].any()
+
+
+def test_stop_on_iterations_runs_exactly_that_many_despite_resampling(demos):
+    # resample_after=1 makes failed iterations draw twice the nominal steps, so a step budget of k
+    # iterations would stop early; the callback counts iterations instead.
+    m = _model(demos, resample_after=1)
+    budget = m.initial_steps + 10 * m.steps_per_iteration
+    m.learn(budget, callback=StopTrainingOnIterations(3))
+    assert m.iteration == 3
+    assert m.num_timesteps < budget
+    m.learn(budget, callback=StopTrainingOnIterations(5), reset_num_timesteps=False)
+    assert m.iteration == 5
+    with pytest.raises(ValueError, match="max_iterations"):
+        StopTrainingOnIterations(-1)
 
 
 def test_same_seed_same_results_and_resume_continues_the_same_curve(demos, tmp_path):

@@ -71,6 +71,18 @@ def test_learned_policy_covariance_maximizes_the_bound(demos):
     np.testing.assert_allclose(model.policy.action_std() ** 2, np.exp(best.x), rtol=1e-5)
 
 
+def test_fixed_policy_action_std_is_a_fraction_of_half_the_control_range(demos):
+    with pytest.raises(ValueError, match="policy_action_std"):
+        _model(demos, policy_action_std=0.0)
+    model = _model(demos, policy_action_std=0.05)
+    model.learn(_steps(model, 2))
+    lo, hi = model.dynamics.control_bounds
+    np.testing.assert_allclose(model.policy.action_std(), 0.05 * 0.5 * (hi - lo), rtol=1e-12)
+    default = _model(demos)
+    default.learn(_steps(default, 1))
+    assert not np.allclose(default.policy.action_std(), model.policy.action_std())
+
+
 def test_learning_logs_keeps_the_covariance_and_pulls_the_policy_onto_q(demos, tmp_path):
     model = _model(demos)
     model.set_logger(configure(str(tmp_path), ["csv"]))

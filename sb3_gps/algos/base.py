@@ -276,9 +276,7 @@ class GuidedPolicySearch(BaseAlgorithm):
         Cholesky factors by ``sqrt(s)`` without another backward pass.
         """
         dyn = self._dyn()
-        lo, hi = dyn.control_bounds if dyn.control_bounds is not None else (-np.ones(dyn.nu), np.ones(dyn.nu))
-        half_range = 0.5 * np.where(np.isfinite(hi - lo), hi - lo, 2.0)
-        std = np.sqrt(np.diagonal(controllers[0].cov, axis1=1, axis2=2)) / half_range
+        std = np.sqrt(np.diagonal(controllers[0].cov, axis1=1, axis2=2)) / self._half_control_range()
         factor = float((action_std / np.median(std)) ** 2)
         self.temperature *= factor
         logger.info(
@@ -292,6 +290,12 @@ class GuidedPolicySearch(BaseAlgorithm):
             LinearGaussianController(c.X_ref, c.U_ref, c.K, c.k, c.chol * scale, dyn.state_diff, dyn.control_bounds)
             for c in controllers
         ]
+
+    def _half_control_range(self) -> Array:
+        """Half the width of each control's range (1 for unbounded controls): the unit of action std settings."""
+        dyn = self._dyn()
+        lo, hi = dyn.control_bounds if dyn.control_bounds is not None else (-np.ones(dyn.nu), np.ones(dyn.nu))
+        return np.asarray(0.5 * np.where(np.isfinite(hi - lo), hi - lo, 2.0), dtype=np.float64)
 
     @property
     def initial_steps(self) -> int:

@@ -163,33 +163,33 @@ class ConstrainedGPS(DistributionMatchingGPS):
             Ad, Bd, derivs = solver.expand(res.X, res.U, cost)
             times.fd += time.perf_counter() - t_fd
             m, Mj = penalty.linearization(res.X)
-            cp = covariance_pass(
-                Ad,
-                Bd,
-                derivs,
-                res.U - m,
-                Mj,
-                Sig_pi,
-                lam,
-                q.K,
-                q.cov,
-                np.zeros((dyn.ndx, dyn.ndx)),
-                sweeps=self.covariance_sweeps,
-                inner_iterations=self.covariance_inner_iterations,
-            )
-            regularized += cp.regularized_steps
-            finite = all(np.all(np.isfinite(a)) for a in (res.X, res.U, cp.K, cp.cov, cp.state_cov))
+            new_q, state_cov = None, None
             try:
-                new_q = (
-                    LinearGaussianController.from_covariance(
+                cp = covariance_pass(
+                    Ad,
+                    Bd,
+                    derivs,
+                    res.U - m,
+                    Mj,
+                    Sig_pi,
+                    lam,
+                    q.K,
+                    q.cov,
+                    np.zeros((dyn.ndx, dyn.ndx)),
+                    sweeps=self.covariance_sweeps,
+                    inner_iterations=self.covariance_inner_iterations,
+                )
+                regularized += cp.regularized_steps
+                state_cov = cp.state_cov
+                if all(np.all(np.isfinite(a)) for a in (res.X, res.U, cp.K, cp.cov, cp.state_cov)):
+                    new_q = LinearGaussianController.from_covariance(
                         res.X, res.U, cp.K, None, cp.cov, dyn.state_diff, dyn.control_bounds
                     )
-                    if finite
-                    else None
-                )
-            except ValueError:
-                new_q = None
-            rejected += not self._accept_distribution(i, new_q, cp.state_cov)
+            except (ValueError, np.linalg.LinAlgError) as err:
+                # A failed factorization is numerical trouble of this condition's update, not of the run:
+                # _accept_distribution keeps the old q_i and logs the rejection.
+                logger.debug("condition %d: covariance pass failed (%s)", i, err)
+            rejected += not self._accept_distribution(i, new_q, state_cov)
             times.trajopt += time.perf_counter() - t0
             logger.debug(
                 "condition %d: mean pass %d iterations (%s), cost %.4g, %.2fs total",

@@ -64,6 +64,9 @@ class VariationalGPS(DistributionMatchingGPS):
         0 keeps ``alpha_final`` from the first E-step).
     :param learn_policy_covariance: maximize the bound over a diagonal policy covariance too (default
         ``False``: fixed, as the thesis; see the module docstring).
+    :param policy_action_std: the fixed policy action standard deviation, as a fraction of half the control
+        range, or ``None`` (default) for the bound's maximizer at the initial distributions (the mean of
+        their action variances). Ignored with ``learn_policy_covariance``.
     :param trajopt_iterations: iLQG iterations of each E-step (default 3).
     :param policy_samples: states per time step for the sample-averaged policy terms (default 4; 0
         linearizes the policy at the mean).
@@ -90,6 +93,7 @@ class VariationalGPS(DistributionMatchingGPS):
         alpha_final: float = 0.1,
         anneal_iterations: int = 50,
         learn_policy_covariance: bool = False,
+        policy_action_std: float | None = None,
         trajopt_iterations: int = 3,
         policy_samples: int = 4,
         initial_action_std: float = 0.1,
@@ -105,7 +109,10 @@ class VariationalGPS(DistributionMatchingGPS):
         self.alpha_initial = float(alpha_initial)
         self.alpha_final = float(alpha_final)
         self.anneal_iterations = int(anneal_iterations)
+        if policy_action_std is not None and not (policy_action_std > 0.0 and math.isfinite(policy_action_std)):
+            raise ValueError(f"policy_action_std must be positive and finite, got {policy_action_std}")
         self.learn_policy_covariance = bool(learn_policy_covariance)
+        self.policy_action_std = None if policy_action_std is None else float(policy_action_std)
         self.policy_covariance_fixed = False
         super().__init__(
             policy,
@@ -142,6 +149,10 @@ class VariationalGPS(DistributionMatchingGPS):
         if self.policy_covariance_fixed:
             return
         nu = self._dyn().nu
+        if self.policy_action_std is not None and not self.learn_policy_covariance:
+            self.policy.set_action_std(self.policy_action_std * self._half_control_range())
+            self.policy_covariance_fixed = True
+            return
         var = np.zeros(nu)
         count = 0
         for i, q in enumerate(self.controllers):

@@ -217,7 +217,8 @@ class CovariancePassResult:
     :param K: feedback gains ``[T, nu, ndx]`` (eq. 5.13).
     :param cov: conditional action covariances ``A_t`` ``[T, nu, nu]`` (eq. 5.14).
     :param state_cov: state covariances ``S_t`` ``[T + 1, ndx, ndx]`` under the returned ``K``, ``A``.
-    :param regularized_steps: steps where ``Q_uu`` was not positive definite and was regularized.
+    :param regularized_steps: steps (in the last sweep) where ``Q_uu`` was not positive definite or ``A_t``
+        was nearly singular, and its eigenvalues were lifted.
     :param max_change: largest relative change of ``A`` in the last sweep (convergence diagnostic).
     """
 
@@ -226,6 +227,15 @@ class CovariancePassResult:
     state_cov: Array
     regularized_steps: int
     max_change: float
+
+
+def _floor_relative_eigenvalues(A: Array, rel: float) -> tuple[Array, bool]:
+    """``A`` with its eigenvalues lifted to at least ``rel`` times the largest, and whether any was."""
+    w, V = np.linalg.eigh(A)
+    floor = max(rel * float(w[-1]), np.finfo(np.float64).tiny)
+    if w[0] >= floor:
+        return A, False
+    return (V * np.maximum(w, floor)) @ V.T, True
 
 
 def _propagate_state_cov(Ad: Array, Bd: Array, K: Array, cov: Array, S0: Array) -> Array:
@@ -255,6 +265,7 @@ def covariance_pass(
     sweeps: int = 2,
     inner_iterations: int = 5,
     min_eig: float = 1e-8,
+    min_relative_eig: float = 1e-12,
     tol: float = 1e-6,
 ) -> CovariancePassResult:
     """Update ``K_t`` and ``A_t`` around a fixed mean (Algorithm 4 lines 12-21).
@@ -263,7 +274,8 @@ def covariance_pass(
     ``Q = l'' + f'^T V_xx f'`` (with ``V_xx = 2 L_S`` of eq. 5.12 from the step after), and ``K_t`` (eq. 5.13)
     and ``A_t`` (eq. 5.14) are recomputed from each other ``inner_iterations`` times. ``Q_uu`` that is not
     positive definite is lifted to ``min_eig`` on its eigenvalues (the CARE needs a positive-definite
-    ``Q_uu``; iLQG's mean pass has its own regularization).
+    ``Q_uu``; iLQG's mean pass has its own regularization), and ``A_t`` is kept positive definite the same
+    way (``min_relative_eig``). Each lift counts in ``regularized_steps``.
 
     :param Ad: state Jacobians ``[T, ndx, ndx]`` at the mean.
     :param Bd: control Jacobians ``[T, ndx, nu]``.
@@ -278,6 +290,9 @@ def covariance_pass(
     :param sweeps: forward/backward sweeps (2, the thesis' "about 2 iterations").
     :param inner_iterations: ``K``/``A`` fixed-point iterations per step (5, the thesis' "about 5").
     :param min_eig: eigenvalue floor of ``Q_uu`` (default 1e-8).
+    :param min_relative_eig: eigenvalue floor of each ``A_t``, relative to its largest eigenvalue (default
+        1e-12). For ``lambda >= 1`` the CARE's solution is singular where ``M`` is (a policy covariance that
+        has collapsed in some direction, or round-off), and ``A_t^{-1}`` is the next step's precision.
     :param tol: stop the inner iterations when ``A`` changes by less than this, relatively (default 1e-6).
     :return: the new ``K``, ``A`` and the state covariances under them.
     """
@@ -307,21 +322,26 @@ def covariance_pass(
             Q_ux = derivs.lux[t] + VB.T @ At
             Q_uu = 0.5 * (Q_uu + Q_uu.T)
             w, V = np.linalg.eigh(Q_uu)
-            if w[0] < min_eig:
-                regularized += 1
+            lifted = bool(w[0] < min_eig)
+            if lifted:
                 Q_uu = (V * np.maximum(w, min_eig)) @ V.T
-            A_t = cov[t]
+            A_t, floored = _floor_relative_eigenvalues(cov[t], min_relative_eig)
+            lifted = lifted or floored
             for _ in range(max(int(inner_iterations), 1)):
                 P = np.linalg.inv(A_t)
                 lP = la[t] * P
                 K_t = -np.linalg.solve(Q_uu + lP, Q_ux - lP @ Mp[t])
                 D = K_t - Mp[t]
-                A_new = solve_covariance_care(Q_uu, mean_term[t] + D @ S[t] @ D.T, la[t])
+                A_new, floored = _floor_relative_eigenvalues(
+                    solve_covariance_care(Q_uu, mean_term[t] + D @ S[t] @ D.T, la[t]), min_relative_eig
+                )
+                lifted = lifted or floored
                 change = float(np.linalg.norm(A_new - A_t)) / max(float(np.linalg.norm(A_t)), 1e-300)
                 A_t = A_new
                 if change < tol:
                     break
             max_change = max(max_change, change)
+            regularized += lifted
             P = np.linalg.inv(A_t)
             K_t = -np.linalg.solve(Q_uu + la[t] * P, Q_ux - la[t] * P @ Mp[t])
             K[t], cov[t] = K_t, A_t
