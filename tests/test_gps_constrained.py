@@ -11,6 +11,7 @@ import csv
 import gymnasium as gym
 import numpy as np
 import pytest
+import torch as th
 from stable_baselines3.common.callbacks import CheckpointCallback, EvalCallback
 from stable_baselines3.common.logger import configure
 from stable_baselines3.common.monitor import Monitor
@@ -128,3 +129,10 @@ def test_load_for_prediction_and_sb3_callbacks(demos, tmp_path):
     np.testing.assert_allclose(a1, a2, rtol=0, atol=1e-12)
     with pytest.raises(RuntimeError, match="prediction only"):
         loaded.learn(10)
+
+
+def test_policy_kwargs_keep_float64_unless_told(demos):
+    model = _model(demos, policy_kwargs={"net_arch": [7]})
+    assert model.policy.dtype == th.float64
+    assert model.policy.mean_net[0].out_features == 7
+    assert _model(demos, policy_kwargs={"dtype": th.float32}).policy.dtype == th.float32

@@ -98,7 +98,8 @@ class GuidedPolicySearch(BaseAlgorithm):
         trajectory distributions have covariance ``temperature * Q_uu^{-1}`` (default 1).
     :param initial_refine_iterations: soft iLQG iterations from each demonstration (default 20).
     :param policy_fit_iterations: L-BFGS iterations per policy fit (default 100).
-    :param policy_kwargs: keyword arguments of the policy (default: float64 parameters, for L-BFGS).
+    :param policy_kwargs: keyword arguments of the policy; ``dtype`` defaults to ``torch.float64`` (for
+        L-BFGS) unless given.
     :param n_threads: simulation threads; ``None`` means the number of cores.
     :param tensorboard_log: TensorBoard log folder, or ``None``.
     :param verbose: 0 none, 1 info, 2 debug (SB3's convention).
@@ -145,7 +146,9 @@ class GuidedPolicySearch(BaseAlgorithm):
             raise ValueError(f"temperature must be positive and finite, got {temperature}")
         if env is not None and not hasattr(env, "num_envs"):
             env = _mujoco_env(env)  # type: ignore[arg-type]
-        kwargs = {"dtype": th.float64} if policy_kwargs is None else dict(policy_kwargs)
+        # float64 unless the caller says otherwise: L-BFGS' line searches need it, and passing only net_arch
+        # must not silently switch the policy to float32.
+        kwargs = {"dtype": th.float64, **(policy_kwargs or {})}
         super().__init__(
             policy,
             env,
