@@ -27,6 +27,7 @@ import logging
 import time
 from pathlib import Path
 
+import gymnasium as gym
 import numpy as np
 
 
@@ -47,13 +48,31 @@ def main() -> None:
     p.add_argument("--starts", type=int, default=20, help="held-out reset states (seeds 1000, 1001, ...)")
     p.add_argument("--target-velocity", type=float, default=None, help="override the cost's v*")
     p.add_argument("--control-weight", type=float, default=None, help="override the cost's w_u")
+    p.add_argument(
+        "--soften-contacts",
+        type=float,
+        nargs=2,
+        metavar=("TIMECONST", "WIDTH"),
+        default=None,
+        help="plan and simulate with every geom's solref time constant and solimp width set to these (the "
+        "thesis used smoothed contacts); the health check and cost stay the env's",
+    )
     p.add_argument("--load", type=Path, default=None)
     p.add_argument("--save", type=Path, default=None)
     p.add_argument("--out", type=Path, default=None, help="write the results as JSON here")
     args = p.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
 
-    dyn = MujocoDynamics.from_env(args.env)
+    env = gym.make(args.env)
+    if args.soften_contacts is not None:
+        timeconst, width = args.soften_contacts
+        model = env.unwrapped.model  # type: ignore[attr-defined]
+        model.geom_solref[:, 0] = timeconst
+        # solimp = (d0, dwidth, width, ...): impedance rises from 0 to 0.95 over `width` of penetration.
+        model.geom_solimp[:, 0] = 0.0
+        model.geom_solimp[:, 1] = 0.95
+        model.geom_solimp[:, 2] = width
+    dyn = MujocoDynamics.from_env(env)
     cost = LocomotionCost.for_env(args.env, target_velocity=args.target_velocity, control_weight=args.control_weight)
     health = gym_health_ranges(args.env)
     T = args.T
@@ -118,6 +137,7 @@ def main() -> None:
     nominal = healthy_steps(q.X_ref)
     result: dict[str, object] = {
         "env": args.env,
+        "soften_contacts": args.soften_contacts,
         "T": T,
         "plan_seconds": plan_s,
         "nominal_healthy_steps": int(nominal),

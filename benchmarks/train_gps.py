@@ -64,6 +64,7 @@ def main() -> None:
         help="vgps: fixed policy action std as a fraction of half the control range (default: the class')",
     )
     p.add_argument("--alpha-final", type=float, default=None, help="vgps: alpha_K (default: the class')")
+    p.add_argument("--fit-iterations", type=int, default=None, help="L-BFGS iterations per policy fit (default 100)")
     p.add_argument("--hidden", type=int, nargs="+", default=None, help="policy hidden layer sizes (default: 50)")
     args = p.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
@@ -73,6 +74,8 @@ def main() -> None:
     extra: dict[str, object] = {"train_on_policy_states": False} if args.no_policy_states else {}
     if args.dual_step_size is not None:
         extra["dual_step_size"] = args.dual_step_size
+    if args.fit_iterations is not None:
+        extra["policy_fit_iterations"] = args.fit_iterations
     if args.hidden is not None:
         extra["policy_kwargs"] = {"net_arch": list(args.hidden)}
     if args.alpha_final is not None:
