@@ -119,12 +119,12 @@ def test_nan_in_the_policy_samples_is_contained(cls, demos, monkeypatch, caplog,
     assert np.all(np.isfinite(model.policy.get_numpy()))
     for q in model.controllers:
         assert all(np.all(np.isfinite(a)) for a in (q.X_ref, q.U_ref, q.K, q.cov))
+    # The corrupted rollouts cost +inf in the logs, not NaN.
+    assert float(_last_row(tmp_path)["gps/policy_cost"]) == np.inf
     if cls is ISGPS:
         # The corrupted samples never enter the sample sets (whose importance weights they would poison).
         assert "non-finite samples" in caplog.text
         assert all(np.all(np.isfinite(s.X)) for s in model.sample_sets)
     else:
-        # The corrupted rollouts cost +inf in the logs, not NaN, and only the finite leading steps of the
-        # policy's own rollout are used as training states.
-        assert float(_last_row(tmp_path)["gps/policy_cost"]) == np.inf
+        # Only the finite leading steps of the policy's own rollout are used as training states.
         assert all(model._steps_inside_marginal(i, X) <= 10 for i, X in enumerate(model.policy_states))

@@ -587,7 +587,9 @@ class ISGPS(GuidedPolicySearch):
         rec("gps/estimated_cost_best", j_best)
         rec("gps/improved", int(improved))
         rec("gps/w_r", self.w_r)
-        rec("gps/policy_cost", float(np.mean(new_policy_costs)) if new_policy_costs.size else math.nan)
+        # No new policy sample survives only when the simulator returned non-finite states for all of them
+        # (they are dropped): log that as an infinite cost, as the other algorithms do, not as NaN.
+        rec("gps/policy_cost", float(np.mean(new_policy_costs)) if new_policy_costs.size else math.inf)
         rec("gps/sample_cost", float(np.mean(guiding_costs)))
         rec("gps/trajectory_cost", float(np.mean(self._guiding_costs())))
         rec("gps/rejected_updates", rejected)
