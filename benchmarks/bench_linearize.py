@@ -30,6 +30,9 @@ def _median_time(fn, reps: int) -> float:
 
 
 def bench_linearize(env_id: str, T: int, reps: int, threads: int) -> dict[str, float]:
+    import mujoco
+    from mujoco import rollout as mj_rollout
+
     from sb3_gps.dynamics import MujocoDynamics
 
     dyn = MujocoDynamics.from_env(env_id, n_threads=threads)
@@ -39,16 +42,19 @@ def bench_linearize(env_id: str, T: int, reps: int, threads: int) -> dict[str, f
     X, W = dyn.rollout(x0, U, return_warmstart=True)
     P = dyn.ndx + dyn.nu + 1
     n = T * P
-    # The baseline: the same batch of full-physics states and controls, simulated with nothing around it.
-    init = np.repeat(dyn._full_states(X[:T]), P, axis=0)
+    # The baseline: the same batch of full-physics states and controls, simulated with nothing around it, by
+    # a rollout object and per-thread data of its own (as many threads as the dynamics use).
+    init = np.repeat(dyn.full_physics_states(X[:T]), P, axis=0)
     controls = np.repeat(np.repeat(U, P, axis=0)[:, None], dyn.frame_skip, axis=1)
     warm = np.repeat(W[:T], P, axis=0)
     out = np.empty((n, dyn.frame_skip, dyn.nstate))
     models = [dyn.model] * n
+    raw_rollout = mj_rollout.Rollout(nthread=dyn.n_threads)
+    raw_datas = [mujoco.MjData(dyn.model) for _ in range(dyn.n_threads)]
 
     def raw() -> None:
-        dyn._rollout.rollout(
-            models, dyn._rollout_datas, init, controls, nstep=dyn.frame_skip,
+        raw_rollout.rollout(
+            models, raw_datas, init, controls, nstep=dyn.frame_skip,
             initial_warmstart=warm, state=out, skip_checks=True,
         )
 
@@ -61,6 +67,7 @@ def bench_linearize(env_id: str, T: int, reps: int, threads: int) -> dict[str, f
     for _ in range(reps):  # interleaved, so machine noise hits both alike
         t_raw.append(_median_time(raw, 1))
         t_lin.append(_median_time(lin, 1))
+    raw_rollout.close()
     dyn.close()
     r, ln = float(np.median(t_raw)), float(np.median(t_lin))
     return {"env": env_id, "T": T, "batch": n, "raw_s": r, "linearize_s": ln, "ratio": ln / r}
@@ -76,7 +83,7 @@ def bench_ilqg_iteration(
     """
     from sb3_gps.costs import LocomotionCost
     from sb3_gps.dynamics import MujocoDynamics
-    from sb3_gps.trajopt import ILQG
+    from sb3_gps.trajopt import ILQG, ILQGSettings
 
     env_id = "Walker2d-v5"
     dyn = MujocoDynamics.from_env(env_id, n_threads=threads)
@@ -86,7 +93,7 @@ def bench_ilqg_iteration(
     if init is not None and init.exists():
         saved = np.load(init)
         x0, U = saved["x0"], saved["U"][:T]
-    solver = ILQG(dyn, cost, line_search_from_last=from_last, line_search_batch=batch)
+    solver = ILQG(dyn, cost, ILQGSettings(line_search_from_last=from_last, line_search_batch=batch))
     solver.solve(x0, U, max_iter=1, compute_controller=False)  # one-off allocations
     res = solver.solve(x0, U, max_iter=iterations, compute_controller=False)
     n_it = len(res.iterations)

@@ -13,7 +13,8 @@ the control range, as ``initial_action_std``), then measures on the true dynamic
 
 Two feedback laws are compared: q's own ``K`` (the box-QP gains of the final soft iLQG backward pass, zero
 for controls that the Newton step would push past a bound) and the *free-set* gains, an LQR recursion at
-the nominal in which only controls that sit at a bound with the gradient pointing outward are clamped.
+the nominal in which only controls that sit at a bound with the gradient pointing outward are clamped
+(:func:`~sb3_gps.trajopt.backward_pass.backward_pass` with ``feedforward=False``).
 
 Run: ``OPENBLAS_NUM_THREADS=1 .venv/bin/python benchmarks/guiding_robustness.py --env Hopper-v5``
 (``--load``/``--save`` a planned q as ``.npz`` to skip the few minutes of planning).
@@ -32,10 +33,11 @@ import numpy as np
 
 
 def main() -> None:
+    from sb3_gps.algos.temperature import half_control_range, temperature_factor_for_action_std
     from sb3_gps.costs import LocomotionCost
     from sb3_gps.costs.locomotion import gym_health_ranges
     from sb3_gps.dynamics import MujocoDynamics
-    from sb3_gps.trajopt import ILQG
+    from sb3_gps.trajopt import ILQG, backward_pass
     from sb3_gps.trajopt.controller import LinearGaussianController
     from sb3_gps.trajopt.planner import TrajectoryPlanner
 
@@ -86,12 +88,12 @@ def main() -> None:
         plan = TrajectoryPlanner.for_env(args.env, dyn, cost).plan(x0, T)
         if plan.controller is None:
             raise RuntimeError("soft iLQG returned no controller")
+        # The GPS algorithms' automatic temperature: scale the covariance (the temperature) so that the median
+        # action std is action_std of half the control range.
         c = plan.controller
-        # As GuidedPolicySearch._calibrate_temperature: scale the covariance (the temperature) so that the
-        # median action std is action_std of half the range.
-        std = np.sqrt(np.diagonal(c.cov, axis1=1, axis2=2)) / half_range
-        scale = args.action_std / float(np.median(std))
-        q = LinearGaussianController(c.X_ref, c.U_ref, c.K, c.k, c.chol * scale, dyn.state_diff, dyn.control_bounds)
+        q = c.scaled(
+            temperature_factor_for_action_std(c, args.action_std, half_control_range(dyn.control_bounds, dyn.nu))
+        )
     plan_s = time.perf_counter() - t0
     if args.save is not None:
         np.savez(args.save, **q.to_arrays())
@@ -110,26 +112,12 @@ def main() -> None:
         ok = ok[..., 1:]  # the health check runs after each step
         return np.where(ok.all(axis=-1), T, np.argmin(ok, axis=-1))
 
-    # Free-set gains at the nominal (see the module docstring).
-    solver = ILQG(dyn, cost)
-    A, B, d = solver.expand(q.X_ref, q.U_ref, cost)
-    K_free = np.zeros_like(q.K)
-    Vx, Vxx = d.lx[T].copy(), d.lxx[T].copy()
-    for t in range(T - 1, -1, -1):
-        Qx, Qu = d.lx[t] + A[t].T @ Vx, d.lu[t] + B[t].T @ Vx
-        Qxx = d.lxx[t] + A[t].T @ Vxx @ A[t]
-        Quu = d.luu[t] + B[t].T @ Vxx @ B[t]
-        Qux = d.lux[t] + B[t].T @ Vxx @ A[t]
-        Quu = 0.5 * (Quu + Quu.T)
-        U_t = q.U_ref[t]
-        clamped = ((U_t >= hi - 1e-9) & (Qu < 0)) | ((U_t <= lo + 1e-9) & (Qu > 0))
-        free = ~clamped
-        if free.any():
-            K_free[t][free] = -np.linalg.solve(Quu[np.ix_(free, free)], Qux[free])
-        Kt = K_free[t]
-        Vx = Qx + Kt.T @ Qu
-        Vxx = Qxx + Kt.T @ Quu @ Kt + Kt.T @ Qux + Qux.T @ Kt
-        Vxx = 0.5 * (Vxx + Vxx.T)
+    # Free-set gains at the nominal (see the module docstring): the backward pass of a nominal held fixed.
+    A, B, d = ILQG(dyn, cost).expand(q.X_ref, q.U_ref, cost)
+    held = backward_pass(A, B, d.lx, d.lu, d.lxx, d.luu, d.lux, bounds=dyn.control_bounds, U=q.U_ref, feedforward=False)
+    if held is None:
+        raise RuntimeError("Q_uu is not positive definite at the nominal: no free-set gains")
+    K_free = held.K
 
     rng = np.random.default_rng(0)
     noise = rng.standard_normal((args.samples, T, dyn.nu))

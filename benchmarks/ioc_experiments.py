@@ -18,7 +18,7 @@ directory (run from the repository root).
 
 Every run ``(setting, n_examples, repeat)`` draws its example starts from ``default_rng([seed, n, repeat])``
 (globally and locally optimal examples of one run share their starts); the evaluation states are the fixed
-held-out :func:`~sb3_gps.ioc.evaluation.evaluation_states`, the same for every method. A fit or evaluation
+held-out :func:`~sb3_gps.ioc.cost_loss.evaluation_states`, the same for every method. A fit or evaluation
 that fails is recorded with its ``error`` and a NaN cost loss instead of ending the experiment.
 
 Run (single-threaded BLAS is faster for these small problems)::

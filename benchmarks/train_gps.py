@@ -30,7 +30,7 @@ import numpy as np
 def main() -> None:
     from sb3_gps.algos import ISGPS, ConstrainedGPS, VariationalGPS
     from sb3_gps.callbacks import StopTrainingOnIterations
-    from sb3_gps.evaluation import evaluate_policy_episodes
+    from sb3_gps.evaluation import evaluate_policy_episodes, mean_forward_velocity
 
     algos = {"cgps": ConstrainedGPS, "isgps": ISGPS, "vgps": VariationalGPS}
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -38,7 +38,13 @@ def main() -> None:
     p.add_argument("--env", default="Hopper-v5")
     p.add_argument("--iterations", type=int, default=40)
     p.add_argument("--conditions", type=int, default=4)
-    p.add_argument("--samples", type=int, default=5)
+    p.add_argument(
+        "--samples",
+        type=int,
+        default=5,
+        help="cgps/vgps: training states per step and condition (n_training_states); isgps: guiding samples "
+        "per condition (n_samples)",
+    )
     p.add_argument("--horizon", type=int, default=500)
     p.add_argument("--seed", type=int, default=0)
     p.add_argument(
@@ -72,6 +78,7 @@ def main() -> None:
     out.mkdir(parents=True, exist_ok=True)
     start = time.perf_counter()
     extra: dict[str, object] = {"train_on_policy_states": False} if args.no_policy_states else {}
+    extra["n_samples" if args.algo == "isgps" else "n_training_states"] = args.samples
     if args.dual_step_size is not None:
         extra["dual_step_size"] = args.dual_step_size
     if args.fit_iterations is not None:
@@ -86,7 +93,6 @@ def main() -> None:
         "MlpPolicy",
         args.env,
         n_conditions=args.conditions,
-        n_samples=args.samples,
         horizon=args.horizon,
         seed=args.seed,
         initial_action_std=args.initial_action_std,
@@ -100,10 +106,10 @@ def main() -> None:
     train_s = time.perf_counter() - start
     model.save(out / "model")
     dyn = model.dynamics
-    Xp, Up = model._policy_rollouts(deterministic=True)
+    Xp, Up = model.rollout_policy(deterministic=True)
     policy_cost = float(np.mean(model.trajectory_costs(Xp, Up)))
-    guiding_cost = float(np.mean([model.trajectory_costs(q.X_ref, q.U_ref) for q in model.controllers]))
-    guiding_v = float(np.mean([(q.X_ref[-1, 0] - q.X_ref[0, 0]) / (args.horizon * dyn.dt) for q in model.controllers]))
+    guiding_cost = float(np.mean(model.nominal_trajectory_costs()))
+    guiding_v = mean_forward_velocity(dyn, np.stack([q.X_ref for q in model.controllers]))  # None: no walker
     episodes = evaluate_policy_episodes(
         lambda o: model.predict(o, deterministic=True)[0],
         args.env,

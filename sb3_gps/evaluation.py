@@ -1,14 +1,23 @@
-"""Judge trajectories by the env itself: replay actions through ``env.step`` and read its own verdicts."""
+"""Judge trajectories by the env itself: replay actions through ``env.step`` and read its own verdicts, run
+policy episodes, and read env-specific quantities for the logs (the forward velocity of a walker).
+
+The algorithms are generic over MuJoCo envs; what a state coordinate *means* (which one is the forward
+position) is knowledge about the env and lives here.
+"""
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import gymnasium as gym
+import mujoco
 import numpy as np
 
 from sb3_gps.dynamics.base import Array
+
+if TYPE_CHECKING:
+    from sb3_gps.dynamics.mujoco import MujocoDynamics
 
 NDArrayBool = np.ndarray[Any, np.dtype[np.bool_]]
 
@@ -48,6 +57,41 @@ class EnvReplay:
     def total_reward(self) -> float:
         """Stock return of the replay (ignoring termination)."""
         return float(np.sum(self.rewards))
+
+
+def forward_position_index(model: mujoco.MjModel) -> int | None:
+    """Index into the state ``x = [qpos, qvel, act]`` of the root's forward (world ``x``) position, or ``None``.
+
+    The Gymnasium locomotion envs give their root body a slide joint along ``x`` (Hopper, Walker2d,
+    HalfCheetah, Swimmer) or a free joint (Ant, Humanoid) as the first joint; either way ``qpos`` holds the
+    root's ``x`` position at that joint's address. Envs whose first joint is neither (e.g. Reacher's hinge)
+    have no forward position.
+
+    :param model: the env's MuJoCo model.
+    :return: the index, or ``None``.
+    """
+    if model.njnt == 0 or model.body_parentid[model.jnt_bodyid[0]] != 0:
+        return None
+    kind = model.jnt_type[0]
+    along_x = kind == mujoco.mjtJoint.mjJNT_SLIDE and np.array_equal(model.jnt_axis[0], [1.0, 0.0, 0.0])
+    if kind == mujoco.mjtJoint.mjJNT_FREE or along_x:
+        return int(model.jnt_qposadr[0])
+    return None
+
+
+def mean_forward_velocity(dynamics: MujocoDynamics, X: Array) -> float | None:
+    """Mean forward velocity of trajectories: the root's forward displacement over the trajectory's time.
+
+    :param dynamics: the dynamics the trajectories were simulated with (their env's model and step ``dt``).
+    :param X: states ``[..., T + 1, nx]``.
+    :return: ``mean((x_T - x_0) / (T dt))`` over the leading dims of the forward position ``x``
+        (:func:`forward_position_index`), or ``None`` for an env without one.
+    """
+    index = forward_position_index(dynamics.model)
+    if index is None:
+        return None
+    T = X.shape[-2] - 1
+    return float(np.mean((X[..., -1, index] - X[..., 0, index]) / (T * dynamics.dt)))
 
 
 def set_env_state(env: gym.Env[Any, Any], x: Array) -> None:

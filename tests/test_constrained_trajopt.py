@@ -8,12 +8,8 @@ import pytest
 from scipy.linalg import solve_continuous_are
 
 from sb3_gps.costs.base import CostDerivatives
-from sb3_gps.trajopt.constrained import (
-    PolicyKLPenalty,
-    covariance_pass,
-    gaussian_kl,
-    solve_covariance_care,
-)
+from sb3_gps.trajopt.covariance_pass import covariance_pass, solve_covariance_care
+from sb3_gps.trajopt.policy_kl import PolicyKLPenalty, gaussian_kl
 
 RNG = np.random.default_rng(0)
 

@@ -23,7 +23,7 @@ T = 30  # GPS_TEST_HORIZON of conftest.py, which builds the demos
 
 def _model(demos, **kw):
     kw.setdefault("seed", 3)
-    return ConstrainedGPS("MlpPolicy", "Hopper-v5", horizon=T, demonstrations=demos, n_samples=2, **kw)
+    return ConstrainedGPS("MlpPolicy", "Hopper-v5", horizon=T, demonstrations=demos, n_training_states=2, **kw)
 
 
 def _steps(model, iterations):
@@ -98,7 +98,7 @@ def test_same_seed_same_results_and_resume_continues_the_same_curve(demos, tmp_p
     for i in range(len(demos)):
         np.testing.assert_array_equal(c.controllers[i].K, b.controllers[i].K)
         np.testing.assert_array_equal(c.duals[i], b.duals[i])
-        np.testing.assert_array_equal(c.samples[i][0], b.samples[i][0])
+        np.testing.assert_array_equal(c.training_states[i][0], b.training_states[i][0])
     c.learn(_steps(c, 2), reset_num_timesteps=False)
     assert c.iteration == 4
     # The resumed run is the uninterrupted one, bit for bit.

@@ -18,7 +18,7 @@ def _state_bytes(model) -> int:
 
 @pytest.mark.parametrize("cls", [ConstrainedGPS, VariationalGPS])
 def test_run_state_does_not_grow_with_iterations(demos, cls):
-    model = cls("MlpPolicy", "Hopper-v5", horizon=T, demonstrations=demos, n_samples=2, seed=1)
+    model = cls("MlpPolicy", "Hopper-v5", horizon=T, demonstrations=demos, n_training_states=2, seed=1)
     model.learn(3 * model.steps_per_iteration)
     after_3 = _state_bytes(model)
     model.learn(4 * model.steps_per_iteration, reset_num_timesteps=False)

@@ -28,7 +28,8 @@ def _model(cls, demos, **kw):
     if cls is ISGPS:
         kw.setdefault("policy_rollouts", 2)
         kw.setdefault("is_iterations", 10)
-    return cls("MlpPolicy", "Hopper-v5", horizon=T, demonstrations=demos, n_samples=2, **kw)
+    kw["n_samples" if cls is ISGPS else "n_training_states"] = 2
+    return cls("MlpPolicy", "Hopper-v5", horizon=T, demonstrations=demos, **kw)
 
 
 def _learn_one(model, tmp_path=None):

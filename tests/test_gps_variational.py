@@ -22,7 +22,7 @@ T = 30  # GPS_TEST_HORIZON of conftest.py, which builds the demos
 
 def _model(demos, **kw):
     kw.setdefault("seed", 3)
-    return VariationalGPS("MlpPolicy", "Hopper-v5", horizon=T, demonstrations=demos, n_samples=2, **kw)
+    return VariationalGPS("MlpPolicy", "Hopper-v5", horizon=T, demonstrations=demos, n_training_states=2, **kw)
 
 
 def _steps(model, iterations):
@@ -62,8 +62,8 @@ def test_learned_policy_covariance_maximizes_the_bound(demos):
     model.learn(_steps(model, 1))
     residuals, action_vars = [], []
     for i, q in enumerate(model.controllers):
-        obs, mu_q = model._policy_targets(i, model.samples[i])
-        n = model.samples[i].shape[0]
+        obs, mu_q = model._policy_targets(i, model.training_states[i])
+        n = model.training_states[i].shape[0]
         residuals.append((model.policy.mean_numpy(obs) - mu_q).reshape(n, T, -1))
         action_vars.append(np.broadcast_to(np.diagonal(q.cov[:T], axis1=1, axis2=2), residuals[-1].shape))
     r, v = np.concatenate(residuals), np.concatenate(action_vars)

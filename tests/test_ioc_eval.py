@@ -1,4 +1,4 @@
-"""Tests for sb3_gps.ioc.examples (value iteration, restarts, example generation) and sb3_gps.ioc.evaluation."""
+"""Tests for sb3_gps.ioc.examples (value iteration, restarts, example generation) and sb3_gps.ioc.cost_loss."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from sb3_gps.envs import CoordinatePoint, PlanarNavigationEnv, RobotArmEnv, TroughPeaksCost, TroughPeaksLayout
-from sb3_gps.ioc.evaluation import CostLossEvaluator, control_curvature, cost_loss, evaluation_states
+from sb3_gps.ioc.cost_loss import CostLossEvaluator, control_curvature, cost_loss, evaluation_states
 from sb3_gps.ioc.examples import (
     BestOfPlanner,
     RestartPlanner,
@@ -20,7 +20,7 @@ from sb3_gps.ioc.examples import (
     task_of,
     trajectory_costs,
 )
-from sb3_gps.ioc.linear import LocalIOC
+from sb3_gps.ioc.local_ioc import LocalIOC
 from sb3_gps.trajopt import ILQG
 
 NAV = PlanarNavigationEnv()

@@ -14,7 +14,8 @@ from sb3_gps.dynamics.analytic import LinearDynamics, PendulumDynamics
 from sb3_gps.ioc.features import ActionSquared, LinearState, QuadraticSetpoint, RBFGrid
 from sb3_gps.ioc.gp import GPCost, GPLikelihood
 from sb3_gps.ioc.likelihood import log_likelihood
-from sb3_gps.ioc.linear import DummyRegularizer, LinearFeatureCost, LocalIOC
+from sb3_gps.ioc.linear import LinearFeatureCost
+from sb3_gps.ioc.local_ioc import DummyRegularizer, LocalIOC
 from sb3_gps.trajopt import ILQG
 
 EPS = 1e-5

@@ -316,7 +316,7 @@ def test_appendix_a_recursion_gives_the_weight_gradient() -> None:
     _, grad = lik.value_and_grad(w)
     batch = prepare_demos(dyn, [(X, U)])[0]
     res = laplace_pass(batch.A, batch.B, expand_cost(LinearFeatureCost(feats, w), batch))
-    from sb3_gps.ioc.linear import stack_features
+    from sb3_gps.ioc.features import stack_features
 
     fb = stack_features(feats, batch)
     tangent = CostExpansion(lx=fb.fx, lu=fb.fu, lxx=fb.fxx, luu=fb.fuu, lux=fb.fux)

@@ -13,13 +13,8 @@ from sb3_gps.costs import Cost
 from sb3_gps.dynamics.analytic import LinearDynamics
 from sb3_gps.ioc.features import ActionSquared, LinearState, QuadraticSetpoint, RBFGrid
 from sb3_gps.ioc.likelihood import log_likelihood
-from sb3_gps.ioc.linear import (
-    DummyRegularizer,
-    IOCOptimizationError,
-    LinearFeatureCost,
-    LinearLikelihood,
-    LocalIOC,
-)
+from sb3_gps.ioc.linear import LinearFeatureCost, LinearLikelihood
+from sb3_gps.ioc.local_ioc import DummyRegularizer, IOCOptimizationError, LocalIOC
 from sb3_gps.trajopt import ILQG
 
 # A stable, fully actuated 2-D LQ system: every weight shapes the actions strongly, so a few thousand

@@ -4,8 +4,11 @@ A GPS run has ``n_conditions`` initial states, one Gaussian trajectory distribut
 (a :class:`~sb3_gps.trajopt.controller.LinearGaussianController`), a parametric policy and an iteration that
 alternates trajectory optimization with policy optimization. This class owns what does not depend on the
 algorithm: building the dynamics from the env, conditions, initial trajectory distributions (MPC + soft
-iLQG, or demonstrations), sampling, the weighted policy fit, the SB3 ``learn`` loop with callbacks and
-logging, and persistence (``save``/``load``).
+iLQG, or demonstrations; the automatic temperature; recentring on their mean trajectories), the policy
+terms and scaled cost the trajectory steps use, sampling, the weighted policy fit, the SB3 ``learn`` loop
+with callbacks and logging, and persistence (``save``/``load``). A subclass supplies what happens after the
+initial distributions exist (:meth:`GuidedPolicySearch._initialize_from_distributions`) and one iteration
+(:meth:`GuidedPolicySearch._train_iteration`).
 
 Counting. ``num_timesteps`` counts env steps of *sample rollouts* (trajectory-distribution and policy
 samples), the quantity SB3 algorithms count. Finite-difference perturbations, line-search candidates and
@@ -16,10 +19,9 @@ simulated, samples included) so that benchmarks can compare total simulation eff
 from __future__ import annotations
 
 import logging
-import math
 import time
 from abc import abstractmethod
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
 from typing import Any, ClassVar, TypeVar
 
@@ -34,15 +36,17 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback
 
-from sb3_gps.algos.state import ArrayStore
-from sb3_gps.costs.base import Cost
+from sb3_gps.algos.array_store import ArrayStore
+from sb3_gps.algos.temperature import half_control_range, temperature_factor_for_action_std
+from sb3_gps.algos.v010_compat import CONTROLLER_GROUP, rename_attributes, upgrade_store
+from sb3_gps.costs.base import Cost, ScaledCost
 from sb3_gps.costs.locomotion import LocomotionCost
 from sb3_gps.dynamics.base import Array
 from sb3_gps.dynamics.mujoco import MujocoDynamics
 from sb3_gps.policies.feedback import PolicyOnStates
 from sb3_gps.policies.gaussian_mlp import GaussianMlpPolicy
 from sb3_gps.trajopt.controller import LinearGaussianController
-from sb3_gps.trajopt.ilqg import ILQG
+from sb3_gps.trajopt.ilqg import ILQG, ILQGSettings
 from sb3_gps.trajopt.planner import TrajectoryPlanner
 
 logger = logging.getLogger(__name__)
@@ -93,10 +97,15 @@ class GuidedPolicySearch(BaseAlgorithm):
         :class:`~sb3_gps.costs.base.Cost` works, e.g. one learned by :class:`~sb3_gps.ioc.LocalIOC`.
     :param demonstrations: optional ``(X[T + 1, nx], U[T, nu])`` per condition to start from instead of
         MPC (their first states become the conditions).
-    :param n_samples: samples per condition and iteration from each trajectory distribution (default 5).
     :param temperature: cost scale: the trajectory objectives use ``cost / temperature``, so the soft
-        trajectory distributions have covariance ``temperature * Q_uu^{-1}`` (default 1).
+        trajectory distributions have covariance ``temperature * Q_uu^{-1}``; ``None`` (default) chooses it
+        from ``initial_action_std`` (:mod:`sb3_gps.algos.temperature`).
+    :param initial_action_std: with ``temperature=None``, the temperature is chosen so that the first
+        condition's initial distribution has this median action standard deviation, as a fraction of half
+        the control range (default 0.1).
     :param initial_refine_iterations: soft iLQG iterations from each demonstration (default 20).
+    :param ilqg_settings: the iLQG constants of every trajectory optimization of the run (MPC planning,
+        full-horizon refinement, the per-iteration trajectory updates); ``None`` means ``ILQGSettings()``.
     :param policy_fit_iterations: L-BFGS iterations per policy fit (default 100).
     :param policy_kwargs: keyword arguments of the policy; ``dtype`` defaults to ``torch.float64`` (for
         L-BFGS) unless given.
@@ -112,6 +121,9 @@ class GuidedPolicySearch(BaseAlgorithm):
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"MlpPolicy": GaussianMlpPolicy}
     policy: GaussianMlpPolicy
+    renamed_since_v010: ClassVar[dict[str, str]] = {}
+    """Names changed since sb3-gps 0.1.0, old -> new, of pickled attributes and of per-condition arrays of
+    :attr:`gps_state`; ``load`` moves a 0.1.0 model's values to the new names (:mod:`sb3_gps.algos.v010_compat`)."""
 
     def __init__(
         self,
@@ -124,9 +136,10 @@ class GuidedPolicySearch(BaseAlgorithm):
         horizon: int = 500,
         cost: Cost | None = None,
         demonstrations: Sequence[Demonstration] | None = None,
-        n_samples: int = 5,
-        temperature: float = 1.0,
+        temperature: float | None = None,
+        initial_action_std: float = 0.1,
         initial_refine_iterations: int = 20,
+        ilqg_settings: ILQGSettings | None = None,
         policy_fit_iterations: int = 100,
         policy_kwargs: dict[str, Any] | None = None,
         n_threads: int | None = None,
@@ -140,10 +153,10 @@ class GuidedPolicySearch(BaseAlgorithm):
             raise ValueError(f"n_conditions must be >= 1, got {n_conditions}")
         if horizon < 2:
             raise ValueError(f"horizon must be >= 2, got {horizon}")
-        if n_samples < 1:
-            raise ValueError(f"n_samples must be >= 1, got {n_samples}")
-        if not (temperature > 0.0 and np.isfinite(temperature)):
+        if temperature is not None and not (temperature > 0.0 and np.isfinite(temperature)):
             raise ValueError(f"temperature must be positive and finite, got {temperature}")
+        if not 0.0 < initial_action_std:
+            raise ValueError(f"initial_action_std must be positive, got {initial_action_std}")
         if env is not None and not hasattr(env, "num_envs"):
             env = _mujoco_env(env)  # type: ignore[arg-type]
         # float64 unless the caller says otherwise: L-BFGS' line searches need it, and passing only net_arch
@@ -165,9 +178,11 @@ class GuidedPolicySearch(BaseAlgorithm):
         self.condition_seed = int(condition_seed)
         self.horizon = int(horizon)
         self.cost = cost
-        self.n_samples = int(n_samples)
-        self.temperature = float(temperature)
+        self.auto_temperature = temperature is None
+        self.temperature = 1.0 if temperature is None else float(temperature)
+        self.initial_action_std = float(initial_action_std)
         self.initial_refine_iterations = int(initial_refine_iterations)
+        self.ilqg_settings = ILQGSettings() if ilqg_settings is None else ilqg_settings
         self.policy_fit_iterations = int(policy_fit_iterations)
         self.n_threads = n_threads
         self._explicit_conditions = None if conditions is None else np.array(conditions, dtype=np.float64)
@@ -183,12 +198,16 @@ class GuidedPolicySearch(BaseAlgorithm):
         self.dynamics: MujocoDynamics | None = None
         self.gps_state = ArrayStore()
         self.controllers: list[LinearGaussianController] = []
+        # Sample env steps drawn since the last count, added to num_timesteps (with on_step calls) by learn.
+        self._pending_steps = 0
         if _init_setup_model:
             self._setup_model()
 
     # ------------------------------------------------------------------ setup
     def _setup_model(self) -> None:
         """Build the policy, the dynamics, the cost and the conditions (SB3 hook, also called by ``load``)."""
+        # ``load`` restores the saved attributes, under their names then, before it calls _setup_model.
+        rename_attributes(self.__dict__, self.renamed_since_v010)
         self._setup_lr_schedule()
         self.set_random_seed(self.seed)
         self.policy = self.policy_class(  # type: ignore[assignment]
@@ -253,52 +272,41 @@ class GuidedPolicySearch(BaseAlgorithm):
         steps, and iLQG cannot recover a fallen start.)
         """
         dyn, cost, T = self._dyn(), self._cost(), self.horizon
-        refiner = ILQG(dyn, cost, temperature=self.temperature)
         out: list[LinearGaussianController] = []
         if self._demonstrations is not None:
+            refiner = ILQG(dyn, cost, self.ilqg_settings, temperature=self.temperature)
             for x0, (_, U) in zip(self.conditions, self._demonstrations, strict=True):
                 res = refiner.solve(x0, U, max_iter=self.initial_refine_iterations)
                 out.append(self._require_controller(res.controller))
             return out
         if self.env_id is not None:
-            planner = TrajectoryPlanner.for_env(self.env_id, dyn, cost)
+            planner = TrajectoryPlanner.for_env(
+                self.env_id, dyn, cost, temperature=self.temperature, ilqg_settings=self.ilqg_settings
+            )
         else:
-            planner = TrajectoryPlanner(dyn, cost)
-        planner.refiner = refiner
+            planner = TrajectoryPlanner(dyn, cost, temperature=self.temperature, ilqg_settings=self.ilqg_settings)
         for x0 in self.conditions:
             out.append(planner.plan(x0, T, planner.default_initial_guess()).controller)
         return out
 
-    def _calibrate_temperature(
-        self, controllers: list[LinearGaussianController], action_std: float
-    ) -> list[LinearGaussianController]:
-        """Choose :attr:`temperature` so that the first distribution's median action std is ``action_std``
-        (a fraction of half the control range), and rescale every distribution's covariance accordingly.
-
-        The soft-optimal covariance is ``temperature * Q_uu^{-1}``: scaling the temperature by ``s`` scales the
-        Cholesky factors by ``sqrt(s)`` without another backward pass.
-        """
-        dyn = self._dyn()
-        std = np.sqrt(np.diagonal(controllers[0].cov, axis1=1, axis2=2)) / self._half_control_range()
-        factor = float((action_std / np.median(std)) ** 2)
+    def _calibrate_temperature(self, controllers: list[LinearGaussianController]) -> list[LinearGaussianController]:
+        """Choose :attr:`temperature` so that the first distribution's median action std is
+        :attr:`initial_action_std` (a fraction of half the control range), and rescale every distribution's
+        covariance accordingly (:mod:`sb3_gps.algos.temperature`)."""
+        factor = temperature_factor_for_action_std(controllers[0], self.initial_action_std, self._half_control_range())
         self.temperature *= factor
         logger.info(
             "%s: temperature %.3g (median initial action std %.3g of half range)",
             type(self).__name__,
             self.temperature,
-            action_std,
+            self.initial_action_std,
         )
-        scale = math.sqrt(factor)
-        return [
-            LinearGaussianController(c.X_ref, c.U_ref, c.K, c.k, c.chol * scale, dyn.state_diff, dyn.control_bounds)
-            for c in controllers
-        ]
+        return [c.scaled(factor) for c in controllers]
 
     def _half_control_range(self) -> Array:
         """Half the width of each control's range (1 for unbounded controls): the unit of action std settings."""
         dyn = self._dyn()
-        lo, hi = dyn.control_bounds if dyn.control_bounds is not None else (-np.ones(dyn.nu), np.ones(dyn.nu))
-        return np.asarray(0.5 * np.where(np.isfinite(hi - lo), hi - lo, 2.0), dtype=np.float64)
+        return half_control_range(dyn.control_bounds, dyn.nu)
 
     @property
     def initial_steps(self) -> int:
@@ -312,12 +320,27 @@ class GuidedPolicySearch(BaseAlgorithm):
         return c
 
     def _recenter(self, c: LinearGaussianController) -> LinearGaussianController:
-        """The same distribution with ``k = 0``: its mean trajectory becomes the reference."""
+        """The same distribution with ``k = 0``: its mean trajectory on the true dynamics becomes the reference."""
+        X, U = self._dyn().rollout_feedback(c.X_ref[0], c)  # no noise: the controller's (clipped) mean
+        return c.recentered(X, U)
+
+    # ------------------------------------------------------------------ what the trajectory steps optimize
+    def _scaled_cost(self, factor: float = 1.0) -> Cost:
+        """``factor * cost / temperature`` (ScaledCost: the Cost protocol promises no arithmetic)."""
+        return ScaledCost(self._cost(), factor / self.temperature)
+
+    def _policy_fns(self) -> tuple[Callable[[Array], Array], Callable[[Array], tuple[Array, Array]]]:
+        """The policy mean at states and its mean with the tangent-space Jacobian (for the policy penalties)."""
         dyn = self._dyn()
-        X, U = dyn.rollout_feedback(
-            c.X_ref[0], LinearGaussianController(c.X_ref, c.U_ref, c.K, c.k, None, dyn.state_diff, dyn.control_bounds)
-        )
-        return LinearGaussianController(X, U, c.K, None, c.chol, dyn.state_diff, dyn.control_bounds)
+        pol = self.policy
+
+        def mean(X: Array) -> Array:
+            return pol.mean_numpy(dyn.obs(X))
+
+        def mean_and_jacobian(X: Array) -> tuple[Array, Array]:
+            return pol.mean_and_state_jacobian(dyn, X)
+
+        return mean, mean_and_jacobian
 
     # ------------------------------------------------------------------ sampling
     def _sample(self, controller: LinearGaussianController, x0: Array, n: int) -> tuple[Array, Array]:
@@ -327,8 +350,15 @@ class GuidedPolicySearch(BaseAlgorithm):
         self._pending_steps += n * self.horizon
         return np.asarray(X), np.asarray(U)
 
-    def _policy_rollouts(self, deterministic: bool = True) -> tuple[Array, Array]:
-        """One rollout of the policy (its mean if ``deterministic``) from every condition."""
+    def rollout_policy(self, deterministic: bool = True) -> tuple[Array, Array]:
+        """Roll the policy out once from every training condition, on the true dynamics.
+
+        During ``learn`` the rollouts' env steps count toward ``num_timesteps``; a stochastic rollout draws its
+        noise from the run's generator (so it changes the samples of a later ``learn``).
+
+        :param deterministic: roll out the policy's mean (default) instead of sampling its actions.
+        :return: states ``[C, T + 1, nx]`` and actions ``[C, T, nu]``.
+        """
         dyn = self._dyn()
         pol = PolicyOnStates(self.policy, dyn, self.horizon)
         noise = None if deterministic else self.rng.standard_normal((len(self.conditions), self.horizon, dyn.nu))
@@ -341,6 +371,10 @@ class GuidedPolicySearch(BaseAlgorithm):
         with np.errstate(all="ignore"):
             c = np.sum(np.asarray(self._cost().value(X, U), dtype=np.float64), axis=-1)
         return np.where(np.isfinite(c), c, np.inf)
+
+    def nominal_trajectory_costs(self) -> list[float]:
+        """The task cost of each trajectory distribution's nominal trajectory ``(X_ref, U_ref)``, per condition."""
+        return [float(self.trajectory_costs(q.X_ref, q.U_ref)) for q in self.controllers]
 
     # ------------------------------------------------------------------ policy fit
     def _fit_policy_mean(self, obs: Array, targets: Array, weights: Array) -> tuple[float, float, bool]:
@@ -384,9 +418,23 @@ class GuidedPolicySearch(BaseAlgorithm):
         self.policy.set_input_normalization(obs.mean(axis=0), obs.std(axis=0))
 
     # ------------------------------------------------------------------ the SB3 loop
-    @abstractmethod
     def _initialize(self) -> None:
-        """Initial trajectory distributions and any pretraining (first ``learn`` only)."""
+        """The first ``learn``'s start: the initial trajectory distributions (calibrated with
+        ``temperature=None``, recentred on their mean trajectories), then the algorithm's own initialization."""
+        t0 = time.perf_counter()
+        controllers = self._initial_controllers()
+        if self.auto_temperature:
+            controllers = self._calibrate_temperature(controllers)
+        self.controllers = [self._recenter(c) for c in controllers]
+        self.logger.record("time/initial_trajectories_s", time.perf_counter() - t0)
+        self._initialize_from_distributions()
+        self.logger.record("gps/temperature", self.temperature)
+        self.logger.record("gps/initial_trajectory_cost", float(np.mean(self.nominal_trajectory_costs())))
+
+    @abstractmethod
+    def _initialize_from_distributions(self) -> None:
+        """What the algorithm does once :attr:`controllers` hold the initial distributions, before its first
+        iteration (training states and the first fit, or guiding samples and pretraining)."""
 
     @abstractmethod
     def _train_iteration(self) -> IterationTimes:
@@ -429,16 +477,23 @@ class GuidedPolicySearch(BaseAlgorithm):
         :return: this model.
         """
         dyn = self._dyn()
-        total, cb = self._setup_learn(total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar)
-        cb.on_training_start(locals(), globals())
+        # Named as OnPolicyAlgorithm.learn names them: callbacks read ``total_timesteps`` from these locals.
+        total_timesteps, callback = self._setup_learn(
+            total_timesteps, callback, reset_num_timesteps, tb_log_name, progress_bar
+        )
+        callback.on_training_start(locals(), globals())
         self._pending_steps = 0
+        keep_going = True
         if not self.initialized:
+            # The initialization samples too (ISGPS' guiding samples): one more collection phase.
+            callback.on_rollout_start()
             t0 = time.perf_counter()
             self._initialize()
             self.logger.record("time/initialization_s", time.perf_counter() - t0)
-        keep_going = self._advance(cb, self._pending_steps)
-        while keep_going and self.num_timesteps < total:
+            keep_going = self._end_collection(callback, total_timesteps)
+        while keep_going and self.num_timesteps < total_timesteps:
             self._pending_steps = 0
+            callback.on_rollout_start()
             t0 = time.perf_counter()
             times = self._train_iteration()
             self.iteration += 1
@@ -451,14 +506,26 @@ class GuidedPolicySearch(BaseAlgorithm):
             self.logger.record("time/policy_fit_s", times.policy_fit)
             for k, v in times.extra.items():
                 self.logger.record(f"time/{k}", v)
-            keep_going = self._advance(cb, self._pending_steps)
+            keep_going = self._end_collection(callback, total_timesteps)
             self.logger.record("time/sim_steps", dyn.simulated_steps)
             self.logger.record("time/total_timesteps", self.num_timesteps)
             self.logger.record("time/time_elapsed", (time.time_ns() - self.start_time) / 1e9)
             if log_interval > 0 and self.iteration % log_interval == 0:
                 self.logger.dump(step=self.num_timesteps)
-        cb.on_training_end()
+        callback.on_training_end()
         return self
+
+    def _end_collection(self, callback: BaseCallback, total_timesteps: int) -> bool:
+        """Close a collection phase as ``OnPolicyAlgorithm`` closes a rollout: count its sample env steps
+        (one ``on_step`` call each), call ``on_rollout_end`` and update the remaining progress.
+
+        :return: ``False`` if a callback asked to stop.
+        """
+        keep_going = self._advance(callback, self._pending_steps)
+        callback.on_rollout_end()
+        if total_timesteps > 0:
+            self._update_current_progress_remaining(self.num_timesteps, total_timesteps)
+        return keep_going
 
     def _advance(self, callback: BaseCallback, steps: int) -> bool:
         """Count ``steps`` sample env steps, calling the callback's ``on_step`` once each."""
@@ -501,6 +568,7 @@ class GuidedPolicySearch(BaseAlgorithm):
         """
         super().set_parameters(load_path_or_dict, exact_match=exact_match, device=device)
         if self.dynamics is not None and len(self.gps_state._buffers) > 0:
+            upgrade_store(self.gps_state, len(self.conditions), self._dyn().control_bounds, self.renamed_since_v010)
             self._restore_state()
 
     def state_arrays(self, name: str, i: int) -> Array:
@@ -513,18 +581,15 @@ class GuidedPolicySearch(BaseAlgorithm):
     def _get(self, name: str, i: int) -> Array:
         return self.gps_state.get(f"c{i}_{name}")
 
+    def _put_group(self, name: str, i: int, arrays: dict[str, Array]) -> None:
+        self.gps_state.put_group(f"c{i}_{name}_", arrays)
+
+    def _get_group(self, name: str, i: int) -> dict[str, Array]:
+        return self.gps_state.get_group(f"c{i}_{name}_")
+
     def _controller_from_store(self, i: int) -> LinearGaussianController:
-        dyn = self._dyn()
-        return LinearGaussianController(
-            self._get("X", i),
-            self._get("U", i),
-            self._get("K", i),
-            self._get("k", i),
-            self._get("chol", i),
-            dyn.state_diff,
-            dyn.control_bounds,
-        )
+        """Condition ``i``'s trajectory distribution, as :meth:`_controller_to_store` stored it."""
+        return LinearGaussianController.from_arrays(self._get_group(CONTROLLER_GROUP, i), self._dyn().state_diff)
 
     def _controller_to_store(self, i: int, c: LinearGaussianController) -> None:
-        for name, value in (("X", c.X_ref), ("U", c.U_ref), ("K", c.K), ("k", c.k), ("chol", c.chol)):
-            self._put(name, i, value)
+        self._put_group(CONTROLLER_GROUP, i, c.to_arrays())

@@ -11,7 +11,7 @@ Each iteration, for every condition ``i``:
 The policy terms ``m_t``, ``M_t`` are averaged over ``policy_samples`` states drawn from ``q_i(x_t)`` (the
 approximation the thesis used, §5.4.1, instead of Appendix C's exact gradients). Then:
 
-3. ``n_samples`` training states ``x_ti`` per step are drawn from each ``q_i``'s Gaussian state marginals.
+3. ``n_training_states`` training states ``x_ti`` per step are drawn from each ``q_i``'s Gaussian state marginals.
 4. **Policy optimization** (§5.4.2): weighted least squares of the policy mean onto the targets
    ``U_t + K_t (x_ti ⊖ X_t)`` with weights ``lambda_t A_t^{-1}`` by L-BFGS; the state-independent diagonal
    policy covariance has the closed form ``sigma_j^2 = sum lambda_t / sum lambda_t (A_t^{-1})_jj`` (the
@@ -34,16 +34,18 @@ from __future__ import annotations
 
 import logging
 import time
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
+from stable_baselines3.common.type_aliases import GymEnv
 
-from sb3_gps.algos.base import IterationTimes
-from sb3_gps.algos.matching import DistributionMatchingGPS, PolicyPhase
+from sb3_gps.algos.matching import ConditionUpdate, DistributionMatchingGPS
 from sb3_gps.dynamics.base import Array
-from sb3_gps.trajopt.constrained import PolicyKLPenalty, covariance_pass
+from sb3_gps.policies.gaussian_mlp import GaussianMlpPolicy
 from sb3_gps.trajopt.controller import LinearGaussianController
+from sb3_gps.trajopt.covariance_pass import covariance_pass
 from sb3_gps.trajopt.ilqg import ILQG
+from sb3_gps.trajopt.policy_kl import PolicyKLPenalty
 
 logger = logging.getLogger(__name__)
 
@@ -54,11 +56,13 @@ class ConstrainedGPS(DistributionMatchingGPS):
     ``model = ConstrainedGPS("MlpPolicy", "Hopper-v5", n_conditions=4); model.learn(100_000)``.
 
     :param policy: ``"MlpPolicy"`` or a GaussianMlpPolicy class.
-    :param env: a Gymnasium MuJoCo env or id.
+    :param env: a Gymnasium MuJoCo env or id (``None`` only when ``load`` builds the model).
     :param lambda_init: initial dual variables (default 1e-2: the first trajectory update is nearly
         unconstrained, and the first policy fit only needs the relative weights).
     :param dual_step_size: ``eta`` of eq. 5.8 (default 1).
     :param lambda_max: cap of the duals (default 1e4, see the module docstring).
+    :param n_training_states: training states ``x_ti`` per time step and condition, drawn from q_i's state
+        marginal every iteration (default 5).
     :param trajopt_iterations: iLQG iterations of the mean pass per GPS iteration (default 3: "a few
         iterations of the trajectory optimization algorithm").
     :param policy_samples: states per time step for the sample-averaged policy terms (default 4; 0
@@ -76,19 +80,22 @@ class ConstrainedGPS(DistributionMatchingGPS):
         simulator clamps actions anyway (default ``False``: it did not help on Hopper-v5, and the Swimmer-v5
         result in the notes was obtained without it).
     :param kwargs: the shared settings of :class:`~sb3_gps.algos.base.GuidedPolicySearch` (``n_conditions``,
-        ``conditions``, ``horizon``, ``cost``, ``demonstrations``, ``n_samples``, ``policy_kwargs``,
-        ``tensorboard_log``, ``verbose``, ``seed``, ...).
+        ``conditions``, ``horizon``, ``cost``, ``demonstrations``, ``policy_kwargs``, ``tensorboard_log``,
+        ``verbose``, ``seed``, ...).
     :raises ValueError: on out-of-range settings.
     """
 
+    trajectory_step_name: ClassVar[str] = "mean pass"
+
     def __init__(
         self,
-        policy: Any,
-        env: Any,
+        policy: str | type[GaussianMlpPolicy],
+        env: GymEnv | str | None,
         *,
         lambda_init: float = 1e-2,
         dual_step_size: float = 1.0,
         lambda_max: float = 1e4,
+        n_training_states: int = 5,
         trajopt_iterations: int = 3,
         policy_samples: int = 4,
         covariance_sweeps: int = 2,
@@ -115,6 +122,7 @@ class ConstrainedGPS(DistributionMatchingGPS):
         super().__init__(
             policy,
             env,
+            n_training_states=n_training_states,
             trajopt_iterations=trajopt_iterations,
             policy_samples=policy_samples,
             initial_action_std=initial_action_std,
@@ -141,83 +149,58 @@ class ConstrainedGPS(DistributionMatchingGPS):
         self.policy.set_action_std(np.sqrt(lam_sum / prec_sum))
 
     # ------------------------------------------------------------------ one iteration
-    def _train_iteration(self) -> IterationTimes:
+    def _update_condition(self, i: int, x0: Array) -> ConditionUpdate:
+        """Algorithm 4: the mean pass (iLQG with the policy penalty), then the covariance pass at the new mean."""
         dyn = self._dyn()
-        times = IterationTimes()
         cost = self._scaled_cost()
         mean_fn, jac_fn = self._policy_fns()
-        Sig_pi = self.policy.action_covariance()
-        rejected = 0
-        regularized = 0
-        for i, x0 in enumerate(self.conditions):
-            t0 = time.perf_counter()
-            q, lam = self.controllers[i], self.duals[i]
-            precision = np.linalg.inv(q.cov)
-            penalty = PolicyKLPenalty(lam, precision, mean_fn, jac_fn, dyn.state_add, self._offsets(self.state_covs[i]))
-            solver = ILQG(dyn, cost)
-            res = solver.solve(
-                x0, q.U_ref, extra_cost=penalty, max_iter=self.trajopt_iterations, compute_controller=False
+        q, lam = self.controllers[i], self.duals[i]
+        precision = np.linalg.inv(q.cov)
+        penalty = PolicyKLPenalty(lam, precision, mean_fn, jac_fn, dyn.state_add, self._offsets(self.state_covs[i]))
+        solver = ILQG(dyn, cost, self.ilqg_settings)
+        res = solver.solve(x0, q.U_ref, extra_cost=penalty, max_iter=self.trajopt_iterations, compute_controller=False)
+        t_fd = time.perf_counter()
+        Ad, Bd, derivs = solver.expand(res.X, res.U, cost)
+        fd_seconds = res.timing.fd + time.perf_counter() - t_fd
+        m, Mj = penalty.linearization(res.X)
+        new_q, state_cov, regularized = None, None, 0
+        try:
+            cp = covariance_pass(
+                Ad,
+                Bd,
+                derivs,
+                res.U - m,
+                Mj,
+                self.policy.action_covariance(),
+                lam,
+                q.K,
+                q.cov,
+                np.zeros((dyn.ndx, dyn.ndx)),
+                sweeps=self.covariance_sweeps,
+                inner_iterations=self.covariance_inner_iterations,
             )
-            times.fd += res.timing.fd
-            t_fd = time.perf_counter()
-            Ad, Bd, derivs = solver.expand(res.X, res.U, cost)
-            times.fd += time.perf_counter() - t_fd
-            m, Mj = penalty.linearization(res.X)
-            new_q, state_cov = None, None
-            try:
-                cp = covariance_pass(
-                    Ad,
-                    Bd,
-                    derivs,
-                    res.U - m,
-                    Mj,
-                    Sig_pi,
-                    lam,
-                    q.K,
-                    q.cov,
-                    np.zeros((dyn.ndx, dyn.ndx)),
-                    sweeps=self.covariance_sweeps,
-                    inner_iterations=self.covariance_inner_iterations,
+            regularized = cp.regularized_steps
+            state_cov = cp.state_cov
+            if all(np.all(np.isfinite(a)) for a in (res.X, res.U, cp.K, cp.cov, cp.state_cov)):
+                new_q = LinearGaussianController.from_covariance(
+                    res.X, res.U, cp.K, None, cp.cov, dyn.state_diff, dyn.control_bounds
                 )
-                regularized += cp.regularized_steps
-                state_cov = cp.state_cov
-                if all(np.all(np.isfinite(a)) for a in (res.X, res.U, cp.K, cp.cov, cp.state_cov)):
-                    new_q = LinearGaussianController.from_covariance(
-                        res.X, res.U, cp.K, None, cp.cov, dyn.state_diff, dyn.control_bounds
-                    )
-            except (ValueError, np.linalg.LinAlgError) as err:
-                # A failed factorization is numerical trouble of this condition's update, not of the run:
-                # _accept_distribution keeps the old q_i and logs the rejection.
-                logger.debug("condition %d: covariance pass failed (%s)", i, err)
-            rejected += not self._accept_distribution(i, new_q, state_cov)
-            times.trajopt += time.perf_counter() - t0
-            logger.debug(
-                "condition %d: mean pass %d iterations (%s), cost %.4g, %.2fs total",
-                i,
-                len(res.iterations),
-                res.message,
-                res.cost,
-                time.perf_counter() - t0,
-            )
-        phase = self._sample_and_fit(times)
-        kl = self._dual_step()
-        self._log_iteration(kl, phase, rejected + phase.bad_conditions, regularized)
-        return times
+        except (ValueError, np.linalg.LinAlgError) as err:
+            # A failed factorization is numerical trouble of this condition's update, not of the run:
+            # _accept_distribution keeps the old q_i and logs the rejection.
+            logger.debug("condition %d: covariance pass failed (%s)", i, err)
+        return ConditionUpdate(new_q, state_cov, res, fd_seconds, regularized)
 
-    def _dual_step(self) -> list[Array]:
-        kl = self._policy_kl()  # KL_t of eq. 5.8
+    def _finish_iteration(self, kl: list[Array], updates: list[ConditionUpdate]) -> None:
+        """The dual step of eq. 5.8 (``KL_t`` is the policy KL over the new training states), then its logs."""
         for i, k in enumerate(kl):
             self.duals[i] = np.clip(self.duals[i] + self.dual_step_size * k, 0.0, self.lambda_max)
-        return kl
-
-    def _log_iteration(self, kl: list[Array], phase: PolicyPhase, rejected: int, regularized: int) -> None:
         rec = self.logger.record
-        self._record_iteration(phase, kl, rejected)
         lam = np.concatenate(self.duals)
         rec("gps/lambda_mean", float(np.mean(lam)))
         rec("gps/lambda_min", float(np.min(lam)))
         rec("gps/lambda_max", float(np.max(lam)))
-        rec("gps/qa_regularized_steps", regularized)
+        rec("gps/qa_regularized_steps", sum(u.regularized_steps for u in updates))
 
     # ------------------------------------------------------------------ persistence
     def _save_state(self) -> None:

@@ -14,7 +14,7 @@ same expression.
 Algorithm 1, line by line:
 
 1-2. Guiding distributions from MPC + soft iLQG (or demonstrations) per condition; ``n_samples`` guiding
-     samples each.
+     samples (rollouts) each.
 3.   Pretraining: ``theta* = argmax sum_i log pi_theta(tau_i)`` over the guiding samples (L-BFGS on the
      mean and log-std).
 4.   ``S`` = guiding samples plus ``policy_rollouts`` samples of ``pi_theta*``.
@@ -54,6 +54,7 @@ from __future__ import annotations
 import logging
 import math
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass, field
 from typing import Any, ClassVar
 
@@ -61,15 +62,15 @@ import numpy as np
 import torch as th
 from numpy.typing import NDArray
 from scipy.optimize import minimize
+from stable_baselines3.common.type_aliases import GymEnv
 
 from sb3_gps.algos.base import GuidedPolicySearch, IterationTimes
-from sb3_gps.costs.base import ScaledCost
 from sb3_gps.dynamics.base import Array
 from sb3_gps.policies.feedback import PolicyOnStates
 from sb3_gps.policies.gaussian_mlp import GaussianMlpPolicy
-from sb3_gps.trajopt.constrained import PolicyKLPenalty
-from sb3_gps.trajopt.controller import LinearGaussianController
+from sb3_gps.trajopt.controller import LinearGaussianController, StateDiff
 from sb3_gps.trajopt.ilqg import ILQG
+from sb3_gps.trajopt.policy_kl import PolicyKLPenalty
 
 logger = logging.getLogger(__name__)
 
@@ -92,11 +93,25 @@ class GuidingSampler:
     """
 
     controller: LinearGaussianController
-    kind: ClassVar[str] = "guiding"
+    kind_code: ClassVar[int] = 0
+    """How a save records this kind of sampler."""
 
     def step_log_probs(self, X: Array, U: Array, obs: Array, policy: GaussianMlpPolicy) -> Array:
         """``log pi_G(u_t | x_t)`` ``[N, T]`` (``obs`` and ``policy`` unused)."""
         return np.asarray(self.controller.trajectory_log_prob(X, U), dtype=np.float64)
+
+    def to_arrays(self) -> dict[str, Array]:
+        """The sampler as plain arrays: its controller's :meth:`~LinearGaussianController.to_arrays`."""
+        return self.controller.to_arrays()
+
+    @classmethod
+    def from_arrays(cls, arrays: Mapping[str, Array], state_diff: StateDiff) -> GuidingSampler:
+        """Rebuild a sampler saved with :meth:`to_arrays`.
+
+        :param arrays: the arrays.
+        :param state_diff: the dynamics' state difference (not stored).
+        """
+        return cls(LinearGaussianController.from_arrays(arrays, state_diff))
 
 
 @dataclass
@@ -107,14 +122,32 @@ class PolicySampler:
     """
 
     theta: Array
-    kind: ClassVar[str] = "policy"
+    kind_code: ClassVar[int] = 1
+    """How a save records this kind of sampler."""
 
     def step_log_probs(self, X: Array, U: Array, obs: Array, policy: GaussianMlpPolicy) -> Array:
         """``log pi_theta_k(u_t | o_t)`` ``[N, T]``, evaluated with ``policy``'s architecture."""
         return np.asarray(_with_parameters(policy, self.theta, lambda: policy.log_prob_numpy(obs, U)))
 
+    def to_arrays(self) -> dict[str, Array]:
+        """The sampler as plain arrays: ``theta``."""
+        return {"theta": self.theta}
+
+    @classmethod
+    def from_arrays(cls, arrays: Mapping[str, Array], state_diff: StateDiff) -> PolicySampler:
+        """Rebuild a sampler saved with :meth:`to_arrays`.
+
+        :param arrays: the arrays.
+        :param state_diff: unused (the signature of :meth:`GuidingSampler.from_arrays`).
+        """
+        return cls(arrays["theta"])
+
 
 Sampler = GuidingSampler | PolicySampler
+SAMPLER_TYPES: dict[int, type[GuidingSampler] | type[PolicySampler]] = {
+    cls.kind_code: cls for cls in (GuidingSampler, PolicySampler)
+}
+"""The sampler classes by the kind code a save records."""
 Indices = NDArray[Any]
 """Integer (or boolean) index arrays into a sample set."""
 
@@ -154,7 +187,9 @@ class ISGPS(GuidedPolicySearch):
     ``model = ISGPS("MlpPolicy", "Swimmer-v5", n_conditions=4); model.learn(100_000)``.
 
     :param policy: ``"MlpPolicy"`` or a GaussianMlpPolicy class.
-    :param env: a Gymnasium MuJoCo env or id.
+    :param env: a Gymnasium MuJoCo env or id (``None`` only when ``load`` builds the model).
+    :param n_samples: guiding samples, rollouts of each guiding distribution per condition, drawn at the
+        start and after every adaptive guiding update (default 5).
     :param policy_rollouts: samples of the new policy per condition and iteration (default 5).
     :param max_active_samples: non-guiding samples per condition in the objective's subset ``S_k``
         (default 20).
@@ -176,16 +211,17 @@ class ISGPS(GuidedPolicySearch):
     :param temperature: the guiding distributions' cost scale (``cost / temperature``); ``None`` chooses it
         as above.
     :param kwargs: the shared settings of :class:`~sb3_gps.algos.base.GuidedPolicySearch` (``n_conditions``,
-        ``conditions``, ``horizon``, ``cost``, ``demonstrations``, ``n_samples`` (guiding samples per
-        condition), ``policy_kwargs``, ``tensorboard_log``, ``verbose``, ``seed``, ...).
+        ``conditions``, ``horizon``, ``cost``, ``demonstrations``, ``policy_kwargs``, ``tensorboard_log``,
+        ``verbose``, ``seed``, ...).
     :raises ValueError: on out-of-range settings.
     """
 
     def __init__(
         self,
-        policy: Any,
-        env: Any,
+        policy: str | type[GaussianMlpPolicy],
+        env: GymEnv | str | None,
         *,
+        n_samples: int = 5,
         policy_rollouts: int = 5,
         max_active_samples: int = 20,
         max_stored_samples: int = 60,
@@ -203,6 +239,8 @@ class ISGPS(GuidedPolicySearch):
         temperature: float | None = None,
         **kwargs: Any,
     ) -> None:
+        if n_samples < 1:
+            raise ValueError(f"n_samples must be >= 1, got {n_samples}")
         if policy_rollouts < 1 or max_active_samples < 1 or max_stored_samples < max_active_samples:
             raise ValueError(
                 "need policy_rollouts >= 1, max_active_samples >= 1 and max_stored_samples >= max_active_samples; "
@@ -216,6 +254,7 @@ class ISGPS(GuidedPolicySearch):
             raise ValueError(
                 "restart_distribution needs guided=True (its restart states come from the guiding samples)"
             )
+        self.n_samples = int(n_samples)
         self.policy_rollouts = int(policy_rollouts)
         self.max_active_samples = int(max_active_samples)
         self.max_stored_samples = int(max_stored_samples)
@@ -229,14 +268,10 @@ class ISGPS(GuidedPolicySearch):
         self.guided = bool(guided)
         self.restart_distribution = bool(restart_distribution)
         self.is_iterations = int(is_iterations)
-        if not 0.0 < initial_action_std:
-            raise ValueError(f"initial_action_std must be positive, got {initial_action_std}")
-        self.initial_action_std = float(initial_action_std)
-        self.auto_temperature = temperature is None
         self.failures = 0
         self.sample_sets: list[SampleSet] = []
         self.best_theta: Array | None = None
-        super().__init__(policy, env, temperature=1.0 if temperature is None else temperature, **kwargs)
+        super().__init__(policy, env, temperature=temperature, initial_action_std=initial_action_std, **kwargs)
 
     @property
     def steps_per_iteration(self) -> int:
@@ -460,14 +495,9 @@ class ISGPS(GuidedPolicySearch):
             self._add_samples(c, PolicySampler(theta.copy()), X[c], U[c], guiding=False)
 
     # ------------------------------------------------------------------ Algorithm 1
-    def _initialize(self) -> None:
+    def _initialize_from_distributions(self) -> None:
+        """Lines 2-4: guiding samples, pretraining on them, and the first samples of the pretrained policy."""
         dyn = self._dyn()
-        t0 = time.perf_counter()
-        controllers = self._initial_controllers()
-        if self.auto_temperature:
-            controllers = self._calibrate_temperature(controllers, self.initial_action_std)
-        self.controllers = [self._recenter(c) for c in controllers]
-        t1 = time.perf_counter()
         obs_dim = int(np.prod(self.observation_space.shape or (1,)))
         self.sample_sets = [self._empty_set(obs_dim) for _ in self.conditions]
         for c, (q, x0) in enumerate(zip(self.controllers, self.conditions, strict=True)):
@@ -483,32 +513,21 @@ class ISGPS(GuidedPolicySearch):
         self.best_theta = theta
         self.policy.set_from_numpy(theta)
         self._add_policy_samples(theta)  # line 4
-        self.logger.record("time/initial_trajectories_s", t1 - t0)
-        self.logger.record("gps/initial_trajectory_cost", float(np.mean(self._guiding_costs())))
-
-    def _guiding_costs(self) -> list[float]:
-        return [float(self.trajectory_costs(q.X_ref, q.U_ref)) for q in self.controllers]
 
     def _adapt_guiding(self, theta: Array, times: IterationTimes) -> int:
         """Line 9: soft DDP on ``cost / temperature - log pi_theta`` from each guiding solution, new samples."""
         dyn, T = self._dyn(), self.horizon
         pol = self.policy
         pol.set_from_numpy(theta)
-        cost = ScaledCost(self._cost(), 1.0 / self.temperature)
+        cost = self._scaled_cost()
         precision = np.broadcast_to(np.linalg.inv(pol.action_covariance()), (T, dyn.nu, dyn.nu))
-
-        def mean(X: Array) -> Array:
-            return pol.mean_numpy(dyn.obs(X))
-
-        def mean_and_jacobian(X: Array) -> tuple[Array, Array]:
-            return pol.mean_and_state_jacobian(dyn, X)
-
+        mean, mean_and_jacobian = self._policy_fns()
         rejected = 0
         try:
             for c, x0 in enumerate(self.conditions):
                 t0 = time.perf_counter()
                 neg_log_pi = PolicyKLPenalty(np.ones(T), precision, mean, mean_and_jacobian, dyn.state_add)
-                res = ILQG(dyn, cost).solve(  # cov = Q_uu^{-1} of cost / temperature - log pi
+                res = ILQG(dyn, cost, self.ilqg_settings).solve(  # cov = Q_uu^{-1} of cost / temperature - log pi
                     x0, self.controllers[c].U_ref, extra_cost=neg_log_pi, max_iter=self.trajopt_iterations
                 )
                 times.fd += res.timing.fd
@@ -591,7 +610,7 @@ class ISGPS(GuidedPolicySearch):
         # (they are dropped): log that as an infinite cost, as the other algorithms do, not as NaN.
         rec("gps/policy_cost", float(np.mean(new_policy_costs)) if new_policy_costs.size else math.inf)
         rec("gps/sample_cost", float(np.mean(guiding_costs)))
-        rec("gps/trajectory_cost", float(np.mean(self._guiding_costs())))
+        rec("gps/trajectory_cost", float(np.mean(self.nominal_trajectory_costs())))
         rec("gps/rejected_updates", rejected)
         rec("gps/samples_stored", int(sum(s.size for s in self.sample_sets)))
         # Effective sample size of the final-step weights, and KL(pi || pi_G) estimated on pi's samples.
@@ -621,32 +640,20 @@ class ISGPS(GuidedPolicySearch):
             for name in ("X", "U", "obs", "cost", "source", "log_p"):
                 self._put(f"set_{name}", c, getattr(s, name))
             self._put("set_guiding", c, s.guiding.astype(np.int64))
-            kinds = []
             for j, sampler in enumerate(s.samplers):
-                kinds.append(0 if sampler.kind == "guiding" else 1)
-                arrays = (
-                    sampler.controller.to_arrays() if isinstance(sampler, GuidingSampler) else {"theta": sampler.theta}
-                )
-                for name, value in arrays.items():
-                    self._put(f"sampler{j}_{name}", c, value)
-            self._put("sampler_kinds", c, np.asarray(kinds, dtype=np.int64))
+                self._put_group(f"sampler{j}", c, sampler.to_arrays())
+            self._put("sampler_kinds", c, np.asarray([sampler.kind_code for sampler in s.samplers], dtype=np.int64))
 
     def _restore_state(self) -> None:
-        dyn = self._dyn()
+        state_diff = self._dyn().state_diff
         self.best_theta = self.gps_state.get("best_theta")
         self.controllers, self.sample_sets = [], []
         for c in range(len(self.conditions)):
             self.controllers.append(self._controller_from_store(c))
-            samplers: list[Sampler] = []
-            for j, kind in enumerate(self._get("sampler_kinds", c).astype(int)):
-                if kind == 0:
-                    names = ("X_ref", "U_ref", "K", "k", "chol", "control_lower", "control_upper")
-                    arrays = {
-                        n: self._get(f"sampler{j}_{n}", c) for n in names if f"c{c}_sampler{j}_{n}" in self.gps_state
-                    }
-                    samplers.append(GuidingSampler(LinearGaussianController.from_arrays(arrays, dyn.state_diff)))
-                else:
-                    samplers.append(PolicySampler(self._get(f"sampler{j}_theta", c)))
+            samplers: list[Sampler] = [
+                SAMPLER_TYPES[int(kind)].from_arrays(self._get_group(f"sampler{j}", c), state_diff)
+                for j, kind in enumerate(self._get("sampler_kinds", c))
+            ]
             self.sample_sets.append(
                 SampleSet(
                     X=self._get("set_X", c),

@@ -10,10 +10,11 @@ Variational GPS (Algorithm 2) and constrained GPS (Algorithm 3) share one struct
 * a policy step that fits the policy mean, by weighted least squares, to ``q_i``'s conditional means at
   training states ``x_ti ~ q_i(x_t)``; only the weights and the covariance update differ.
 
-:class:`DistributionMatchingGPS` owns these pieces; subclasses supply the trajectory step
-(:meth:`~sb3_gps.algos.base.GuidedPolicySearch._train_iteration`), the per-step weights of the fit
-(:meth:`DistributionMatchingGPS._target_weights`) and the policy covariance update
-(:meth:`DistributionMatchingGPS._update_policy_covariance`).
+:class:`DistributionMatchingGPS` owns these pieces and the iteration that runs them; subclasses supply one
+condition's trajectory step (:meth:`DistributionMatchingGPS._update_condition`), what follows the policy
+step (:meth:`DistributionMatchingGPS._finish_iteration`: the dual step, the algorithm's own logs), the
+per-step weights of the fit (:meth:`DistributionMatchingGPS._target_weights`) and the policy covariance
+update (:meth:`DistributionMatchingGPS._update_policy_covariance`).
 
 Departures from the thesis shared by both algorithms, each for a stated reason:
 
@@ -35,19 +36,20 @@ import logging
 import math
 import time
 from abc import abstractmethod
-from collections.abc import Callable
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
 from scipy.stats import chi2
+from stable_baselines3.common.type_aliases import GymEnv
 
 from sb3_gps.algos.base import GuidedPolicySearch, IterationTimes
-from sb3_gps.costs.base import Cost, ScaledCost
 from sb3_gps.dynamics.base import Array
-from sb3_gps.trajopt.constrained import gaussian_kl
+from sb3_gps.evaluation import mean_forward_velocity
+from sb3_gps.policies.gaussian_mlp import GaussianMlpPolicy
 from sb3_gps.trajopt.controller import LinearGaussianController
-from sb3_gps.trajopt.ilqg import ILQG
+from sb3_gps.trajopt.ilqg import ILQG, ILQGResult
+from sb3_gps.trajopt.policy_kl import gaussian_kl
 
 logger = logging.getLogger(__name__)
 
@@ -70,6 +72,24 @@ class PolicyPhase:
     U: Array
 
 
+@dataclass
+class ConditionUpdate:
+    """What one condition's trajectory step (:meth:`DistributionMatchingGPS._update_condition`) produced.
+
+    :param controller: the new ``q_i``, or ``None`` if the step failed.
+    :param state_cov: its state marginal covariances ``S_t`` ``[T + 1, ndx, ndx]``, or ``None``.
+    :param solve: the step's iLQG run (for the debug log: iterations, message, objective).
+    :param fd_seconds: the step's finite-difference time, the solve's included.
+    :param regularized_steps: time steps at which the step regularized a matrix to keep it positive definite.
+    """
+
+    controller: LinearGaussianController | None
+    state_cov: Array | None
+    solve: ILQGResult
+    fd_seconds: float
+    regularized_steps: int = 0
+
+
 def psd_sqrt(S: Array) -> Array:
     """Symmetric square roots of PSD matrices ``[..., n, n]`` (robust to tiny negative eigenvalues)."""
     w, V = np.linalg.eigh(0.5 * (S + np.swapaxes(S, -1, -2)))
@@ -81,52 +101,59 @@ class DistributionMatchingGPS(GuidedPolicySearch):
     :class:`~sb3_gps.algos.constrained.ConstrainedGPS` (see the module docstring).
 
     :param policy: ``"MlpPolicy"`` or a GaussianMlpPolicy class.
-    :param env: a Gymnasium MuJoCo env or id.
+    :param env: a Gymnasium MuJoCo env or id (``None`` only when ``load`` builds the model).
+    :param n_training_states: training states ``x_ti`` per time step and condition, drawn from q_i's state
+        marginal every iteration (default 5; they cost no env steps).
     :param trajopt_iterations: iLQG iterations of the trajectory step per GPS iteration (default 3: "a few
         iterations of the trajectory optimization algorithm").
     :param policy_samples: states per time step for the sample-averaged policy terms (default 4; 0
         linearizes the policy at the mean).
-    :param initial_action_std: with ``temperature=None``, the temperature is chosen so that the first
-        condition's initial distribution has this median action standard deviation, as a fraction of half
-        the control range (default 0.1).
-    :param temperature: cost scale (``cost / temperature``); ``None`` chooses it as above.
     :param train_on_policy_states: also fit the policy at the states of its own latest rollouts, while they
         stay inside q_i's state marginal, to q_i's feedback law there (default ``True``).
     :param clip_targets: clip the policy's targets (and the KL's q means) to the control bounds, where the
         simulator clamps actions anyway (default ``False``).
-    :param kwargs: the shared settings of :class:`~sb3_gps.algos.base.GuidedPolicySearch`.
+    :param kwargs: the shared settings of :class:`~sb3_gps.algos.base.GuidedPolicySearch` (``temperature``,
+        ``initial_action_std``, ...).
     :raises ValueError: on out-of-range settings.
+    :raises TypeError: for ``n_samples``, which these algorithms do not have (see ``n_training_states``).
     """
+
+    renamed_since_v010: ClassVar[dict[str, str]] = {"n_samples": "n_training_states", "samples": "training_states"}
+    trajectory_step_name: ClassVar[str] = "trajectory step"
+    """What the per-condition debug log calls :meth:`_update_condition`."""
 
     def __init__(
         self,
-        policy: Any,
-        env: Any,
+        policy: str | type[GaussianMlpPolicy],
+        env: GymEnv | str | None,
         *,
+        n_training_states: int = 5,
         trajopt_iterations: int = 3,
         policy_samples: int = 4,
-        initial_action_std: float = 0.1,
-        temperature: float | None = None,
         train_on_policy_states: bool = True,
         clip_targets: bool = False,
         **kwargs: Any,
     ) -> None:
+        if "n_samples" in kwargs:
+            # 0.1.0 called the training states n_samples, a name that means trajectory samples in ISGPS.
+            raise TypeError(
+                f"{type(self).__name__} has no n_samples: its training states per step are n_training_states"
+            )
+        if n_training_states < 1:
+            raise ValueError(f"n_training_states must be >= 1, got {n_training_states}")
         if trajopt_iterations < 1 or policy_samples < 0:
             raise ValueError(
                 f"need trajopt_iterations >= 1 and policy_samples >= 0, got {trajopt_iterations}, {policy_samples}"
             )
-        if not 0.0 < initial_action_std:
-            raise ValueError(f"initial_action_std must be positive, got {initial_action_std}")
+        self.n_training_states = int(n_training_states)
         self.trajopt_iterations = int(trajopt_iterations)
         self.policy_samples = int(policy_samples)
-        self.initial_action_std = float(initial_action_std)
-        self.auto_temperature = temperature is None
         self.state_covs: list[Array] = []
-        self.samples: list[Array] = []
+        self.training_states: list[Array] = []
         self.policy_states: list[Array] = []
         self.train_on_policy_states = bool(train_on_policy_states)
         self.clip_targets = bool(clip_targets)
-        super().__init__(policy, env, temperature=1.0 if temperature is None else temperature, **kwargs)
+        super().__init__(policy, env, **kwargs)
 
     @property
     def steps_per_iteration(self) -> int:
@@ -135,6 +162,18 @@ class DistributionMatchingGPS(GuidedPolicySearch):
         return 2 * len(self.conditions) * self.horizon
 
     # ------------------------------------------------------------------ subclass hooks
+    @abstractmethod
+    def _update_condition(self, i: int, x0: Array) -> ConditionUpdate:
+        """The trajectory step of condition ``i`` (initial state ``x0``): a new q_i and its state marginal,
+        which the iteration installs if they are finite (:meth:`_accept_distribution`)."""
+
+    def _finish_iteration(self, kl: list[Array], updates: list[ConditionUpdate]) -> None:
+        """After the policy step: the algorithm's own updates and logs; nothing by default.
+
+        :param kl: per condition, KL(pi || q_i) per step over the new training states (:meth:`_policy_kl`).
+        :param updates: the iteration's trajectory steps, one per condition.
+        """
+
     @abstractmethod
     def _target_weights(self, i: int) -> Array:
         """The fit's weight matrices ``[T, nu, nu]`` for condition ``i``'s targets at each step."""
@@ -147,23 +186,6 @@ class DistributionMatchingGPS(GuidedPolicySearch):
         """Create the algorithm's own state (e.g. duals) before the first policy fit; nothing by default."""
 
     # ------------------------------------------------------------------ helpers
-    def _scaled_cost(self, factor: float = 1.0) -> Cost:
-        """``factor * cost / temperature`` (ScaledCost: the Cost protocol promises no arithmetic)."""
-        return ScaledCost(self._cost(), factor / self.temperature)
-
-    def _policy_fns(self) -> tuple[Callable[[Array], Array], Callable[[Array], tuple[Array, Array]]]:
-        """The policy mean at states and its mean with the tangent-space Jacobian (for the penalties)."""
-        dyn = self._dyn()
-        pol = self.policy
-
-        def mean(X: Array) -> Array:
-            return pol.mean_numpy(dyn.obs(X))
-
-        def mean_and_jacobian(X: Array) -> tuple[Array, Array]:
-            return pol.mean_and_state_jacobian(dyn, X)
-
-        return mean, mean_and_jacobian
-
     def _offsets(self, S: Array) -> Array | None:
         """Zero-mean tangent samples ``[T, M, ndx]`` from ``N(0, S_t)`` for the sample-averaged policy terms."""
         if self.policy_samples == 0:
@@ -175,7 +197,7 @@ class DistributionMatchingGPS(GuidedPolicySearch):
         return np.einsum("tij,tmj->tmi", psd_sqrt(S[:T]), z)
 
     def _marginal_states(self, i: int) -> Array:
-        """``n_samples`` training states per step from q_i's Gaussian state marginals: ``[N, T, nx]``.
+        """``n_training_states`` training states per step from q_i's Gaussian state marginals: ``[N, T, nx]``.
 
         The thesis trains on ``x_ti ~ q(x_t)``. These are drawn from the Laplace marginals ``N(X_t, S_t)``
         rather than by rolling ``q_i`` out on the simulator: on contact-rich gaits even 0.5 % action noise
@@ -183,7 +205,7 @@ class DistributionMatchingGPS(GuidedPolicySearch):
         sample's targets ``U_t + K_t dx`` are meaningless extrapolations of the local feedback.
         """
         dyn, q, T = self._dyn(), self.controllers[i], self.horizon
-        z = self.rng.standard_normal((self.n_samples, T, dyn.ndx))
+        z = self.rng.standard_normal((self.n_training_states, T, dyn.ndx))
         dx = np.einsum("tij,ntj->nti", psd_sqrt(self.state_covs[i][:T]), z)
         return np.asarray(dyn.state_add(np.broadcast_to(q.X_ref[:T], dx.shape[:2] + (dyn.nx,)), dx))
 
@@ -214,11 +236,10 @@ class DistributionMatchingGPS(GuidedPolicySearch):
 
         ``steps`` (default ``horizon``) says how many leading steps ``Xs`` covers.
         """
-        dyn, q = self._dyn(), self.controllers[i]
+        dyn = self._dyn()
         T = self.horizon if steps is None else int(steps)
         Xs = Xs[:, :T]
-        dx = dyn.state_diff(np.broadcast_to(q.X_ref[:T], Xs.shape), Xs)
-        mu_q = q.U_ref[None, :T] + q.k[None, :T] + np.einsum("tij,ntj->nti", q.K[:T], dx)
+        mu_q = self.controllers[i].trajectory_mean(Xs, steps=T)
         if self.clip_targets and dyn.control_bounds is not None:
             # The simulator clamps every action to ctrlrange; fitting the unclamped feedback extrapolation
             # (|K dx| reaches several times the range) spends the policy's capacity on actions never applied.
@@ -231,7 +252,7 @@ class DistributionMatchingGPS(GuidedPolicySearch):
         dyn, T = self._dyn(), self.horizon
         Sig = self.policy.action_covariance()
         out = []
-        for i, X in enumerate(self.samples):
+        for i, X in enumerate(self.training_states):
             obs, mu_q = self._policy_targets(i, X)
             n = X.shape[0]
             mu_pi = self.policy.mean_numpy(obs).reshape(n, T, dyn.nu)
@@ -242,35 +263,57 @@ class DistributionMatchingGPS(GuidedPolicySearch):
     def _policy_residual_rms(self) -> float:
         """RMS of ``mu_pi(x) - mu_q(x)`` over all training states: how closely the policy matches the q_i."""
         sq, count = 0.0, 0
-        for i, X in enumerate(self.samples):
+        for i, X in enumerate(self.training_states):
             obs, mu_q = self._policy_targets(i, X)
             sq += float(np.sum((self.policy.mean_numpy(obs) - mu_q) ** 2))
             count += mu_q.size
         return math.sqrt(sq / count)
 
     # ------------------------------------------------------------------ initialization
-    def _initialize(self) -> None:
+    def _initialize_from_distributions(self) -> None:
+        """State marginals of the initial q_i, the first training states (which also standardize the policy's
+        inputs), the algorithm's own state, and the first policy fit."""
         dyn = self._dyn()
-        t0 = time.perf_counter()
-        controllers = self._initial_controllers()
-        if self.auto_temperature:
-            controllers = self._calibrate_temperature(controllers, self.initial_action_std)
-        self.controllers = [self._recenter(c) for c in controllers]
         cost = self._scaled_cost()
-        solver = ILQG(dyn, cost)
+        solver = ILQG(dyn, cost, self.ilqg_settings)
         self.state_covs = []
         for q in self.controllers:
             Ad, Bd, _ = solver.expand(q.X_ref, q.U_ref, cost)
             self.state_covs.append(self._state_marginal(q, Ad, Bd))
-        t1 = time.perf_counter()
-        self.samples = [self._marginal_states(i) for i in range(len(self.controllers))]
-        self._set_input_normalization(np.concatenate(self.samples))
+        self.training_states = [self._marginal_states(i) for i in range(len(self.controllers))]
+        self._set_input_normalization(np.concatenate(self.training_states))
         self._init_algorithm_state()
         self._policy_step()
-        self.logger.record("time/initial_trajectories_s", t1 - t0)
-        self.logger.record("gps/temperature", self.temperature)
-        costs = [float(self.trajectory_costs(q.X_ref, q.U_ref)) for q in self.controllers]
-        self.logger.record("gps/initial_trajectory_cost", float(np.mean(costs)))
+
+    # ------------------------------------------------------------------ one iteration
+    def _train_iteration(self) -> IterationTimes:
+        """The trajectory step of every condition (:meth:`_update_condition`), new training states and the
+        policy step (:meth:`_sample_and_fit`), the subclass' :meth:`_finish_iteration`, then the shared logs."""
+        times = IterationTimes()
+        updates: list[ConditionUpdate] = []
+        rejected = 0
+        for i, x0 in enumerate(self.conditions):
+            t0 = time.perf_counter()
+            update = self._update_condition(i, x0)
+            times.fd += update.fd_seconds
+            rejected += not self._accept_distribution(i, update.controller, update.state_cov)
+            times.trajopt += time.perf_counter() - t0
+            logger.debug(
+                "%s: condition %d: %s, %d iterations (%s), objective %.4g, %.2fs",
+                type(self).__name__,
+                i,
+                self.trajectory_step_name,
+                len(update.solve.iterations),
+                update.solve.message,
+                update.solve.cost,
+                time.perf_counter() - t0,
+            )
+            updates.append(update)
+        phase = self._sample_and_fit(times)
+        kl = self._policy_kl()
+        self._finish_iteration(kl, updates)
+        self._record_iteration(phase, kl, rejected + phase.bad_conditions)
+        return times
 
     # ------------------------------------------------------------------ shared iteration pieces
     def _accept_distribution(self, i: int, new_q: LinearGaussianController | None, state_cov: Array | None) -> bool:
@@ -301,7 +344,7 @@ class DistributionMatchingGPS(GuidedPolicySearch):
                     "%s: non-finite training states for condition %d; reusing the last", type(self).__name__, i
                 )
             else:
-                self.samples[i] = states
+                self.training_states[i] = states
         return bad
 
     def _sample_and_fit(self, times: IterationTimes) -> PolicyPhase:
@@ -316,7 +359,7 @@ class DistributionMatchingGPS(GuidedPolicySearch):
         fit = self._policy_step()
         times.policy_fit = time.perf_counter() - t0
         t0 = time.perf_counter()
-        Xp, Up = self._policy_rollouts(deterministic=True)
+        Xp, Up = self.rollout_policy(deterministic=True)
         self.policy_states = [Xp[i] for i in range(Xp.shape[0])]
         times.sampling += time.perf_counter() - t0
         return PolicyPhase(fit=fit, bad_conditions=bad, guiding=guiding, X=Xp, U=Up)
@@ -324,7 +367,7 @@ class DistributionMatchingGPS(GuidedPolicySearch):
     def _policy_step(self) -> tuple[float, float, bool]:
         """Weighted least squares of the policy mean onto q_i's conditional means, then its covariance."""
         obs, targets, weights = [], [], []
-        for i, X in enumerate(self.samples):
+        for i, X in enumerate(self.training_states):
             o, a = self._policy_targets(i, X)
             W = self._target_weights(i)  # [T, nu, nu]
             n = X.shape[0]
@@ -348,9 +391,9 @@ class DistributionMatchingGPS(GuidedPolicySearch):
 
     def _record_iteration(self, phase: PolicyPhase, kl: list[Array], rejected: int) -> None:
         """Log the costs of the trajectory distributions, guiding samples and policy, KL(pi || q), the fit,
-        rejected updates and the policy's velocity."""
+        rejected updates and, for a walker, the policy's forward velocity."""
         rec = self.logger.record
-        traj_costs = [float(self.trajectory_costs(q.X_ref, q.U_ref)) for q in self.controllers]
+        traj_costs = self.nominal_trajectory_costs()
         sample_costs = np.concatenate([self.trajectory_costs(X, U) for X, U in phase.guiding])
         policy_costs = self.trajectory_costs(phase.X, phase.U)
         klc = np.concatenate(kl)
@@ -365,19 +408,16 @@ class DistributionMatchingGPS(GuidedPolicySearch):
         rec("gps/policy_fit_loss", phase.fit[1])
         rec("gps/policy_fit_accepted", int(phase.fit[2]))
         rec("gps/rejected_updates", rejected)
-        if self._dyn().simulated_steps:
-            Xp = phase.X
-            rec(
-                "gps/policy_forward_velocity",
-                float(np.mean((Xp[:, -1, 0] - Xp[:, 0, 0]) / (self.horizon * self._dyn().dt))),
-            )
+        velocity = mean_forward_velocity(self._dyn(), phase.X)
+        if velocity is not None:
+            rec("gps/policy_forward_velocity", velocity)
 
     # ------------------------------------------------------------------ persistence
     def _save_state(self) -> None:
         for i, q in enumerate(self.controllers):
             self._controller_to_store(i, q)
             self._put("S", i, self.state_covs[i])
-            self._put("samples", i, self.samples[i])
+            self._put("training_states", i, self.training_states[i])
             if self.policy_states:
                 self._put("policy_states", i, self.policy_states[i])
 
@@ -385,10 +425,10 @@ class DistributionMatchingGPS(GuidedPolicySearch):
         n = len(self.conditions)
         self.controllers = [self._controller_from_store(i) for i in range(n)]
         self.state_covs = [self._get("S", i) for i in range(n)]
-        self.samples = [self._get("samples", i) for i in range(n)]
+        self.training_states = [self._get("training_states", i) for i in range(n)]
         has_policy_states = "c0_policy_states" in self.gps_state
         self.policy_states = [self._get("policy_states", i) for i in range(n)] if has_policy_states else []
 
     def _excluded_save_params(self) -> list[str]:
-        """The covariances and samples travel in :attr:`gps_state` (tensors), not in the pickle."""
-        return [*super()._excluded_save_params(), "state_covs", "samples", "policy_states"]
+        """The covariances and training states travel in :attr:`gps_state` (tensors), not in the pickle."""
+        return [*super()._excluded_save_params(), "state_covs", "training_states", "policy_states"]

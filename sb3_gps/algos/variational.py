@@ -35,20 +35,17 @@ states, input standardization and the automatic temperature.
 
 from __future__ import annotations
 
-import logging
 import math
-import time
-from typing import Any
+from typing import Any, ClassVar
 
 import numpy as np
+from stable_baselines3.common.type_aliases import GymEnv
 
-from sb3_gps.algos.base import IterationTimes
-from sb3_gps.algos.matching import DistributionMatchingGPS, PolicyPhase
+from sb3_gps.algos.matching import ConditionUpdate, DistributionMatchingGPS
 from sb3_gps.dynamics.base import Array
-from sb3_gps.trajopt.constrained import PolicyKLPenalty
+from sb3_gps.policies.gaussian_mlp import GaussianMlpPolicy
 from sb3_gps.trajopt.ilqg import ILQG
-
-logger = logging.getLogger(__name__)
+from sb3_gps.trajopt.policy_kl import PolicyKLPenalty
 
 
 class VariationalGPS(DistributionMatchingGPS):
@@ -57,7 +54,7 @@ class VariationalGPS(DistributionMatchingGPS):
     ``model = VariationalGPS("MlpPolicy", "Swimmer-v5", n_conditions=4); model.learn(100_000)``.
 
     :param policy: ``"MlpPolicy"`` or a GaussianMlpPolicy class.
-    :param env: a Gymnasium MuJoCo env or id.
+    :param env: a Gymnasium MuJoCo env or id (``None`` only when ``load`` builds the model).
     :param alpha_initial: ``alpha_0`` of the annealing schedule (default 1).
     :param alpha_final: ``alpha_K`` (default 0.1).
     :param anneal_iterations: ``K``, the iteration at which ``alpha`` reaches ``alpha_final`` (default 50;
@@ -67,6 +64,8 @@ class VariationalGPS(DistributionMatchingGPS):
     :param policy_action_std: the fixed policy action standard deviation, as a fraction of half the control
         range, or ``None`` (default) for the bound's maximizer at the initial distributions (the mean of
         their action variances). Ignored with ``learn_policy_covariance``.
+    :param n_training_states: training states ``x_ti`` per time step and condition, drawn from q_i's state
+        marginal every iteration (default 5).
     :param trajopt_iterations: iLQG iterations of each E-step (default 3).
     :param policy_samples: states per time step for the sample-averaged policy terms (default 4; 0
         linearizes the policy at the mean).
@@ -79,21 +78,24 @@ class VariationalGPS(DistributionMatchingGPS):
         stay inside q_i's state marginal (default ``True``; see :mod:`sb3_gps.algos.matching`).
     :param clip_targets: clip the policy's targets to the control bounds (default ``False``).
     :param kwargs: the shared settings of :class:`~sb3_gps.algos.base.GuidedPolicySearch` (``n_conditions``,
-        ``conditions``, ``horizon``, ``cost``, ``demonstrations``, ``n_samples``, ``policy_kwargs``,
-        ``tensorboard_log``, ``verbose``, ``seed``, ...).
+        ``conditions``, ``horizon``, ``cost``, ``demonstrations``, ``policy_kwargs``, ``tensorboard_log``,
+        ``verbose``, ``seed``, ...).
     :raises ValueError: on out-of-range settings.
     """
 
+    trajectory_step_name: ClassVar[str] = "E-step"
+
     def __init__(
         self,
-        policy: Any,
-        env: Any,
+        policy: str | type[GaussianMlpPolicy],
+        env: GymEnv | str | None,
         *,
         alpha_initial: float = 1.0,
         alpha_final: float = 0.1,
         anneal_iterations: int = 50,
         learn_policy_covariance: bool = False,
         policy_action_std: float | None = None,
+        n_training_states: int = 5,
         trajopt_iterations: int = 3,
         policy_samples: int = 4,
         initial_action_std: float = 0.1,
@@ -117,6 +119,7 @@ class VariationalGPS(DistributionMatchingGPS):
         super().__init__(
             policy,
             env,
+            n_training_states=n_training_states,
             trajopt_iterations=trajopt_iterations,
             policy_samples=policy_samples,
             initial_action_std=initial_action_std,
@@ -156,51 +159,34 @@ class VariationalGPS(DistributionMatchingGPS):
         var = np.zeros(nu)
         count = 0
         for i, q in enumerate(self.controllers):
-            var += np.sum(np.diagonal(q.cov[: self.horizon], axis1=1, axis2=2), axis=0) * self.samples[i].shape[0]
-            count += self.samples[i].shape[0] * self.horizon
+            n = self.training_states[i].shape[0]
+            var += np.sum(np.diagonal(q.cov[: self.horizon], axis1=1, axis2=2), axis=0) * n
+            count += n * self.horizon
             if self.learn_policy_covariance:
-                obs, mu_q = self._policy_targets(i, self.samples[i])
+                obs, mu_q = self._policy_targets(i, self.training_states[i])
                 var += np.sum((self.policy.mean_numpy(obs) - mu_q) ** 2, axis=0)
         self.policy.set_action_std(np.sqrt(var / count))
         self.policy_covariance_fixed = not self.learn_policy_covariance
 
     # ------------------------------------------------------------------ one iteration
-    def _train_iteration(self) -> IterationTimes:
+    def _update_condition(self, i: int, x0: Array) -> ConditionUpdate:
+        """The E-step: soft iLQG on ``alpha_k cost / temperature - log pi`` from q_i's mean, and the new q_i's
+        state marginal through the same linearization."""
         dyn = self._dyn()
-        times = IterationTimes()
-        alpha = self.alpha(self.iteration + 1)
-        cost = self._scaled_cost(alpha)
+        cost = self._scaled_cost(self.alpha(self.iteration + 1))
         mean_fn, jac_fn = self._policy_fns()
         precision = np.broadcast_to(np.linalg.inv(self.policy.action_covariance()), (self.horizon, dyn.nu, dyn.nu))
-        unit = np.ones(self.horizon)
-        rejected = 0
-        for i, x0 in enumerate(self.conditions):
-            t0 = time.perf_counter()
-            q = self.controllers[i]
-            # -log pi(u | x) up to a constant, sample-averaged over the current marginals.
-            neg_log_pi = PolicyKLPenalty(
-                unit, precision, mean_fn, jac_fn, dyn.state_add, self._offsets(self.state_covs[i])
-            )
-            solver = ILQG(dyn, cost)
-            res = solver.solve(x0, q.U_ref, extra_cost=neg_log_pi, max_iter=self.trajopt_iterations)
-            times.fd += res.timing.fd
-            new_q, state_cov = res.controller, None
-            if new_q is not None and res.jacobians is not None:
-                state_cov = self._state_marginal(new_q, *res.jacobians)
-            rejected += not self._accept_distribution(i, new_q, state_cov)
-            times.trajopt += time.perf_counter() - t0
-            logger.debug(
-                "condition %d: E-step %d iterations (%s), objective %.4g, %.2fs",
-                i,
-                len(res.iterations),
-                res.message,
-                res.cost,
-                time.perf_counter() - t0,
-            )
-        phase = self._sample_and_fit(times)
-        self._log_iteration(alpha, phase, rejected + phase.bad_conditions)
-        return times
+        # -log pi(u | x) up to a constant, sample-averaged over the current marginals.
+        neg_log_pi = PolicyKLPenalty(
+            np.ones(self.horizon), precision, mean_fn, jac_fn, dyn.state_add, self._offsets(self.state_covs[i])
+        )
+        solver = ILQG(dyn, cost, self.ilqg_settings)
+        res = solver.solve(x0, self.controllers[i].U_ref, extra_cost=neg_log_pi, max_iter=self.trajopt_iterations)
+        new_q, state_cov = res.controller, None
+        if new_q is not None and res.jacobians is not None:
+            state_cov = self._state_marginal(new_q, *res.jacobians)
+        return ConditionUpdate(new_q, state_cov, res, res.timing.fd)
 
-    def _log_iteration(self, alpha: float, phase: PolicyPhase, rejected: int) -> None:
-        self._record_iteration(phase, self._policy_kl(), rejected)
-        self.logger.record("gps/alpha", alpha)
+    def _finish_iteration(self, kl: list[Array], updates: list[ConditionUpdate]) -> None:
+        """Log this iteration's ``alpha_k``."""
+        self.logger.record("gps/alpha", self.alpha(self.iteration + 1))

@@ -238,8 +238,12 @@ class MujocoDynamics:
         qvel = np.asarray(getattr(unwrapped, "init_qvel", np.zeros(self.nv)), dtype=np.float64)
         return np.concatenate([qpos, qvel, np.zeros(self.na)])
 
-    def _full_states(self, x: Array) -> Array:
-        """MuJoCo full-physics states ``[N, nstate]`` for states ``x[N, nx]`` at time 0."""
+    def full_physics_states(self, x: Array) -> Array:
+        """MuJoCo full-physics states (``mjSTATE_FULLPHYSICS``, as ``mujoco.rollout`` takes them) at time 0.
+
+        :param x: states ``[N, nx]``.
+        :return: ``[N, nstate]``.
+        """
         full = np.repeat(self._template_state[None], x.shape[0], axis=0)
         q, v, a = self.split(x)
         full[:, self._qpos_at : self._qpos_at + self.nq] = q
@@ -374,7 +378,7 @@ class MujocoDynamics:
         # Each action is held for frame_skip physics steps; one rollout call carries the warmstart across
         # steps exactly as the env's persistent MjData does.
         controls = np.repeat(Ub, fs, axis=1)
-        init = self._full_states(X0)
+        init = self.full_physics_states(X0)
         w0 = None if warmstart is None else np.broadcast_to(np.asarray(warmstart, np.float64), (n, self.nv))
         states, _ = self._rollout.rollout(
             self.model,

@@ -9,7 +9,7 @@ each joint is a damped double integrator driven by its own torque, stepped with 
 ``q`` are the relative joint angles (not wrapped), ``omega`` their velocities and ``gain`` the angular
 acceleration of a joint at full normalized torque ``|u_i| = 1``. The joint-space dynamics are linear; all of
 the task's nonlinearity is in the forward kinematics the cost is evaluated through
-(:class:`~sb3_gps.envs.features.PlanarArmKinematics`): ``n`` equal links of total length 1 with the base
+(:class:`PlanarArmKinematics`): ``n`` equal links of total length 1 with the base
 at the origin. The true cost is the trough-and-peaks layout at the end effector plus ``w_u |u|^2``::
 
     trough at (0.5, 0), peaks at (0.5 ± 0.25, ± 0.25), every Gaussian with standard deviation 0.15
@@ -23,12 +23,114 @@ from __future__ import annotations
 from typing import Any
 
 import numpy as np
+from numpy.typing import ArrayLike
 
 from sb3_gps.dynamics.analytic import LinearDynamics
 from sb3_gps.dynamics.base import Array
 from sb3_gps.envs.base import TroughPeaksEnv
-from sb3_gps.envs.features import EndEffectorPosition, EndEffectorRBF, PlanarArmKinematics, TroughPeaksLayout
+from sb3_gps.envs.point_features import EndEffectorPosition, EndEffectorRBF, check_states
+from sb3_gps.envs.trough_peaks import TroughPeaksLayout
 from sb3_gps.ioc.features import Feature
+
+
+class PlanarArmKinematics:
+    """Forward kinematics of a planar serial arm whose relative joint angles are the first ``n`` state entries.
+
+    Link ``i`` has absolute angle ``phi_i = q_0 + ... + q_i`` and the end effector is
+    ``p = base + sum_i l_i (cos phi_i, sin phi_i)``. Since ``phi_i`` depends on ``q_j`` for ``j <= i``::
+
+        dp / dq_j         = sum_{i >= j} l_i (-sin phi_i, cos phi_i)
+        d^2p / dq_j dq_k  = -sum_{i >= max(j, k)} l_i (cos phi_i, sin phi_i)
+
+    Entries of the state after the angles (velocities) do not move the end effector.
+
+    :param link_lengths: the ``n`` link lengths (positive).
+    :param nx: state size (at least ``n``); default ``2 n`` (angles and velocities).
+    :param base: position of the first joint, default the origin.
+    :raises ValueError: on non-positive lengths or a state too small for the angles.
+    """
+
+    def __init__(self, link_lengths: ArrayLike, nx: int | None = None, base: ArrayLike = (0.0, 0.0)) -> None:
+        lengths = np.atleast_1d(np.asarray(link_lengths, dtype=np.float64))
+        if lengths.ndim != 1 or lengths.size < 1 or np.any(~np.isfinite(lengths)) or np.any(lengths <= 0.0):
+            raise ValueError(f"link_lengths must be positive and finite, got {link_lengths!r}")
+        n = lengths.size
+        nx = 2 * n if nx is None else int(nx)
+        if nx < n:
+            raise ValueError(f"the state (nx={nx}) must hold the {n} joint angles")
+        b = np.asarray(base, dtype=np.float64)
+        if b.shape != (2,) or not np.all(np.isfinite(b)):
+            raise ValueError(f"base must be a finite planar point, got {base!r}")
+        self._lengths = lengths
+        self._nx = nx
+        self._base = b
+
+    @property
+    def nx(self) -> int:
+        """State size."""
+        return self._nx
+
+    @property
+    def n_links(self) -> int:
+        """Number of links (and joint angles)."""
+        return int(self._lengths.size)
+
+    @property
+    def link_lengths(self) -> Array:
+        """Link lengths ``[n]``."""
+        return self._lengths.copy()
+
+    @property
+    def reach(self) -> float:
+        """Distance from the base to the fully stretched end effector."""
+        return float(np.sum(self._lengths))
+
+    def joint_positions(self, X: Array) -> Array:
+        """Positions of the base, every joint and the end effector, batched.
+
+        :param X: states ``[..., nx]``.
+        :return: points ``[..., n + 1, 2]`` (base first, end effector last).
+        """
+        phi = np.cumsum(check_states(X, self._nx)[..., : self.n_links], axis=-1)
+        seg = self._lengths * np.stack([np.cos(phi), np.sin(phi)], axis=-1).swapaxes(-1, -2)  # [..., 2, n]
+        cum = np.cumsum(seg, axis=-1).swapaxes(-1, -2)  # [..., n, 2]
+        start = np.broadcast_to(np.zeros(2), cum.shape[:-2] + (1, 2))
+        return self._base + np.concatenate([start, cum], axis=-2)
+
+    def points(self, X: Array) -> Array:
+        """End-effector positions, batched.
+
+        :param X: states ``[..., nx]``.
+        :return: points ``[..., 2]``.
+        """
+        phi = np.cumsum(check_states(X, self._nx)[..., : self.n_links], axis=-1)
+        return self._base + np.stack([np.cos(phi) @ self._lengths, np.sin(phi) @ self._lengths], axis=-1)
+
+    def derivatives(self, X: Array) -> tuple[Array, Array, Array]:
+        """End-effector positions with exact Jacobians and Hessians w.r.t. the state.
+
+        :param X: states ``[N, nx]``.
+        :return: ``P[N, 2]``, ``J[N, 2, nx]``, ``H[N, 2, nx, nx]``.
+        """
+        Xa = check_states(X, self._nx)
+        N, n = Xa.shape[0], self.n_links
+        phi = np.cumsum(Xa[:, :n], axis=1)
+        c, s = self._lengths * np.cos(phi), self._lengths * np.sin(phi)  # per-link contributions [N, n]
+        # Tail sums over links i >= j: reverse cumulative sums.
+        c_tail = np.cumsum(c[:, ::-1], axis=1)[:, ::-1]
+        s_tail = np.cumsum(s[:, ::-1], axis=1)[:, ::-1]
+        J = np.zeros((N, 2, self._nx))
+        J[:, 0, :n] = -s_tail
+        J[:, 1, :n] = c_tail
+        jk = np.maximum.outer(np.arange(n), np.arange(n))  # the tail starts at max(j, k)
+        H = np.zeros((N, 2, self._nx, self._nx))
+        H[:, 0, :n, :n] = -c_tail[:, jk]
+        H[:, 1, :n, :n] = -s_tail[:, jk]
+        P = self._base + np.stack([np.sum(c, axis=1), np.sum(s, axis=1)], axis=-1)
+        return P, J, H
+
+    def __repr__(self) -> str:
+        return f"PlanarArmKinematics(link_lengths={self._lengths.tolist()}, nx={self._nx}, base={self._base.tolist()})"
 
 
 class ArmDynamics(LinearDynamics):

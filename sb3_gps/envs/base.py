@@ -21,9 +21,10 @@ from numpy.typing import ArrayLike
 
 from sb3_gps.dynamics.analytic import LinearDynamics
 from sb3_gps.dynamics.base import Array
-from sb3_gps.envs.features import PointMap, TroughPeaksCost, TroughPeaksLayout
-from sb3_gps.envs.grid import StateGrid, action_grid
+from sb3_gps.envs.point_features import PointMap
+from sb3_gps.envs.trough_peaks import TroughPeaksCost, TroughPeaksLayout
 from sb3_gps.ioc.features import ActionSquared, Feature
+from sb3_gps.ioc.grid import StateGrid, action_grid
 
 FeatureKind = Literal["grid", "position"]
 

@@ -18,7 +18,8 @@ import numpy as np
 from sb3_gps.dynamics.analytic import LinearDynamics
 from sb3_gps.dynamics.base import Array
 from sb3_gps.envs.base import TroughPeaksEnv
-from sb3_gps.envs.features import CoordinatePoint, TroughPeaksLayout
+from sb3_gps.envs.point_features import CoordinatePoint
+from sb3_gps.envs.trough_peaks import TroughPeaksLayout
 from sb3_gps.ioc.features import Feature, LinearState, RBFGrid
 
 

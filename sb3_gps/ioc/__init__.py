@@ -1,5 +1,6 @@
 """Local inverse optimal control (thesis chapter 4): features, the Laplace log-likelihood, linear and GP costs,
-and the §4.6 experiment tools (examples, the MaxEnt and OptV baselines, the cost loss)."""
+the §4.4 optimizer (:class:`LocalIOC`), and the §4.6 experiment tools (examples, state grids, the MaxEnt and
+OptV baselines, the cost loss)."""
 
 from sb3_gps.ioc.baselines import (
     BaselineResult,
@@ -8,7 +9,7 @@ from sb3_gps.ioc.baselines import (
     OptV,
     OptVCost,
 )
-from sb3_gps.ioc.evaluation import (
+from sb3_gps.ioc.cost_loss import (
     CostLossEvaluator,
     CostLossResult,
     control_curvature,
@@ -30,6 +31,7 @@ from sb3_gps.ioc.features import (
     ActionSquared,
     BaseFeature,
     Feature,
+    FeatureBatch,
     FeatureDerivatives,
     LinearState,
     MovingGaussian,
@@ -38,8 +40,10 @@ from sb3_gps.ioc.features import (
     check_feature_output,
     evaluate_features,
     feature_labels,
+    stack_features,
 )
 from sb3_gps.ioc.gp import GPCost, GPLikelihood, GPParams
+from sb3_gps.ioc.grid import StateGrid, action_grid
 from sb3_gps.ioc.likelihood import (
     CostExpansion,
     DemoBatch,
@@ -52,16 +56,13 @@ from sb3_gps.ioc.likelihood import (
     prepare_demos,
     validate_demos,
 )
-from sb3_gps.ioc.linear import (
+from sb3_gps.ioc.linear import LinearFeatureCost, LinearLikelihood
+from sb3_gps.ioc.local_ioc import (
     ALRound,
     DummyRegularizer,
-    FeatureBatch,
     IOCOptimizationError,
     IOCResult,
-    LinearFeatureCost,
-    LinearLikelihood,
     LocalIOC,
-    stack_features,
 )
 
 __all__ = [
@@ -98,7 +99,9 @@ __all__ = [
     "QuadraticSetpoint",
     "RBFGrid",
     "RestartPlanner",
+    "StateGrid",
     "ValueIterationPlanner",
+    "action_grid",
     "check_feature_output",
     "control_curvature",
     "cost_loss",

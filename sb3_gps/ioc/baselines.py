@@ -1,10 +1,10 @@
 """The prior IOC methods the thesis compares against in §4.6: MaxEnt IRL and OptV.
 
-Both follow :class:`~sb3_gps.ioc.linear.LocalIOC`'s interface, ``fit(demos) -> Cost``, and are meant for
+Both follow :class:`~sb3_gps.ioc.local_ioc.LocalIOC`'s interface, ``fit(demos) -> Cost``, and are meant for
 the navigation task and the 2-link arm (their discretizations grow exponentially with the dimension).
 
 **MaxEnt IRL** (Ziebart 2010; :class:`MaxEntIRL`) with a linear cost ``w^T f(x, u)`` on a state-action
-grid. States are a :class:`~sb3_gps.envs.grid.StateGrid` whose multilinear interpolation weights are the
+grid. States are a :class:`~sb3_gps.ioc.grid.StateGrid` whose multilinear interpolation weights are the
 transition probabilities of the discrete MDP, actions a finite set. With steps-to-go ``k`` (the dynamics and
 cost are time-invariant) soft value iteration computes::
 
@@ -45,7 +45,6 @@ import logging
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
 
 import numpy as np
 import scipy.sparse as sp
@@ -56,12 +55,9 @@ from scipy.special import logsumexp
 from sb3_gps.costs.base import Array, BaseCost, CostDerivatives, check_trajectory
 from sb3_gps.dynamics.base import Dynamics
 from sb3_gps.ioc.features import Feature
+from sb3_gps.ioc.grid import StateGrid
 from sb3_gps.ioc.likelihood import validate_demos
 from sb3_gps.ioc.linear import LinearFeatureCost
-
-if TYPE_CHECKING:
-    # Only for annotations: sb3_gps.envs builds on sb3_gps.ioc (a run-time import would be circular).
-    from sb3_gps.envs.grid import StateGrid
 
 logger = logging.getLogger(__name__)
 

@@ -11,7 +11,7 @@
   (:func:`locally_optimal_examples`), which converges to whichever local optimum is nearest.
 
 Value iteration uses the cost only through the batched :meth:`Cost.value`, so any learned cost can be
-planned with (the evaluation of :mod:`sb3_gps.ioc.evaluation` does so). With a grid of ``S`` points,
+planned with (the evaluation of :mod:`sb3_gps.ioc.cost_loss` does so). With a grid of ``S`` points,
 ``A`` discrete actions and ``D`` state dimensions, the next states of all ``S A`` pairs are interpolated
 once into a sparse ``[S A, S]`` matrix with ``2^D`` entries per row; each backward step is then one sparse
 product ``Q = C + P V_{t+1}`` and a minimum over actions.
@@ -21,19 +21,15 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Sequence
-from typing import TYPE_CHECKING, Any, Protocol, runtime_checkable
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 from numpy.typing import ArrayLike
 
 from sb3_gps.costs.base import Array, Cost
 from sb3_gps.dynamics.base import Dynamics
+from sb3_gps.ioc.grid import StateGrid
 from sb3_gps.trajopt import ILQG
-
-if TYPE_CHECKING:
-    # Only for annotations: sb3_gps.envs builds on sb3_gps.ioc, so importing it here at run time would be
-    # circular (the tasks are recognized by the IOCTask protocol instead).
-    from sb3_gps.envs.grid import StateGrid
 
 logger = logging.getLogger(__name__)
 

@@ -23,6 +23,10 @@ Features that read individual state coordinates take ``indices`` into the state 
 ``tangent_indices`` into ``dx`` and the tangent size ``ndx``; both default to the Euclidean case
 (``tangent_indices = indices``, ``ndx = nx``). Coordinates that are parts of a quaternion cannot be used:
 their derivative is not a single tangent component.
+
+:func:`stack_features` evaluates feature blocks along every demo of a
+:class:`~sb3_gps.ioc.likelihood.DemoBatch` at once (:class:`FeatureBatch`), the input of the linear and GP
+likelihoods (:mod:`sb3_gps.ioc.linear`, :mod:`sb3_gps.ioc.gp`).
 """
 
 from __future__ import annotations
@@ -36,6 +40,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from sb3_gps.costs.base import Array, check_trajectory
+from sb3_gps.ioc.likelihood import DemoBatch
 
 
 @dataclass
@@ -274,7 +279,62 @@ class BaseFeature(ABC):
         """
 
 
-class RBFGrid(_StateIndexed, BaseFeature):
+class _GaussianBumps(_StateIndexed, BaseFeature):
+    """Gaussian bumps of the point ``p = x[indices]``: values and exact derivatives, shared by the bump features.
+
+    ``f_j(x_t) = exp(-1/2 sum_d (p_d - c_{t,j,d})^2 / s_{j,d}^2)`` (:func:`gaussian_bumps`). Subclasses place
+    the centres ``c`` (:meth:`_bump_centers`: fixed, or per step) and the widths ``s`` (:meth:`_set_width`,
+    ``[D]`` or ``[m, D]``). No control dependence.
+    """
+
+    _width: Array
+    _inv_var: Array
+
+    def _set_width(self, width: Array) -> None:
+        """Check and store the standard deviations ``s`` (``[D]`` or ``[m, D]``) and ``1 / s^2``.
+
+        :param width: the standard deviations.
+        :raises ValueError: if one is not positive and finite.
+        """
+        if np.any(~np.isfinite(width)) or np.any(width <= 0.0):
+            raise ValueError(f"{type(self).__name__} width must be positive and finite, got {width}")
+        self._width = width
+        self._inv_var = 1.0 / width**2
+
+    @abstractmethod
+    def _bump_centers(self, T: int) -> Array:
+        """Centres for a trajectory with ``T`` actions: ``[m, D]`` (every step) or ``[T + 1, m, D]`` (per step)."""
+
+    def value(self, X: Array, U: Array) -> Array:
+        """Bump values, batched: ``[..., T + 1, k]``.
+
+        :param X: states ``[..., T + 1, nx]``.
+        :param U: controls ``[..., T, nu]`` (only their number of steps is used).
+        :return: values ``[..., T + 1, k]``.
+        """
+        Xa, Ua = check_trajectory(X, U)
+        self._check_nx(Xa.shape[-1])
+        f, _, _ = gaussian_bumps(Xa[..., list(self._indices)], self._bump_centers(Ua.shape[-2]), self._inv_var)
+        return f
+
+    def evaluate(self, X: Array, U: Array) -> FeatureDerivatives:
+        """Bump values and exact derivatives.
+
+        :param X: states ``[T + 1, nx]``.
+        :param U: controls ``[T, nu]``.
+        :return: the derivative block (no control dependence).
+        """
+        Xa, _, T, ndx, nu = self._dims(X, U)
+        out = _zeros(T, self.size, ndx, nu)
+        f, grad, hess = gaussian_bumps(Xa[:, list(self._indices)], self._bump_centers(T), self._inv_var)
+        ti = np.array(self._tangent)
+        out.f[:] = f
+        out.fx[:, :, ti] = grad
+        out.fxx[:, :, ti[:, None], ti[None, :]] = hess
+        return out
+
+
+class RBFGrid(_GaussianBumps):
     """Gaussian radial basis functions on a regular grid over a point ``p = x[indices]`` (thesis §4.6).
 
     ``f_c(x) = exp(-1/2 sum_d (p_d - c_d)^2 / width_d^2)`` for every grid center ``c``; the thesis uses a
@@ -320,10 +380,7 @@ class RBFGrid(_StateIndexed, BaseFeature):
             w = np.where(w > 0.0, w, 1.0)
         else:
             w = np.broadcast_to(np.asarray(width, dtype=np.float64), (D,)).copy()
-        if np.any(~np.isfinite(w)) or np.any(w <= 0.0):
-            raise ValueError(f"RBFGrid width must be positive and finite, got {w}")
-        self._width = w
-        self._inv_var = 1.0 / w**2
+        self._set_width(w)
 
     @property
     def size(self) -> int:
@@ -345,39 +402,15 @@ class RBFGrid(_StateIndexed, BaseFeature):
         """``rbf(c_0, c_1, ...)`` per center."""
         return tuple("rbf(" + ", ".join(f"{c:.3g}" for c in center) + ")" for center in self._centers)
 
-    def value(self, X: Array, U: Array) -> Array:
-        """RBF values, batched: ``[..., T + 1, k]``.
-
-        :param X: states ``[..., T + 1, nx]``.
-        :param U: controls ``[..., T, nu]`` (unused).
-        :return: values ``[..., T + 1, k]``.
-        """
-        Xa, _ = check_trajectory(X, U)
-        self._check_nx(Xa.shape[-1])
-        f, _, _ = gaussian_bumps(Xa[..., list(self._indices)], self._centers, self._inv_var)
-        return f
-
-    def evaluate(self, X: Array, U: Array) -> FeatureDerivatives:
-        """RBF values and exact derivatives.
-
-        :param X: states ``[T + 1, nx]``.
-        :param U: controls ``[T, nu]``.
-        :return: the derivative block (no control dependence).
-        """
-        Xa, _, T, ndx, nu = self._dims(X, U)
-        out = _zeros(T, self.size, ndx, nu)
-        f, grad, hess = gaussian_bumps(Xa[:, list(self._indices)], self._centers, self._inv_var)
-        ti = list(self._tangent)
-        out.f[:] = f
-        out.fx[:, :, ti] = grad
-        out.fxx[:, :, np.array(ti)[:, None], np.array(ti)[None, :]] = hess
-        return out
+    def _bump_centers(self, T: int) -> Array:
+        """The grid centres ``[k, D]``, the same at every step."""
+        return self._centers
 
     def __repr__(self) -> str:
         return f"RBFGrid(indices={self._indices}, k={self.size}, width={self._width.tolist()})"
 
 
-class MovingGaussian(_StateIndexed, BaseFeature):
+class MovingGaussian(_GaussianBumps):
     """Gaussian bumps centered on objects that move along known paths (the driving features of §4.6.4).
 
     ``f_j(x_t) = exp(-1/2 sum_d (p_d - c_{t,j,d})^2 / width_{j,d}^2)`` with ``p = x[indices]`` and the
@@ -415,11 +448,8 @@ class MovingGaussian(_StateIndexed, BaseFeature):
             w = np.broadcast_to(w, (m, D)).copy()
         except ValueError:
             raise ValueError(f"width must be a scalar, [D={D}] or [m={m}, D={D}], got shape {w.shape}") from None
-        if np.any(~np.isfinite(w)) or np.any(w <= 0.0):
-            raise ValueError(f"MovingGaussian width must be positive and finite, got {w}")
+        self._set_width(w)
         self._positions = pos
-        self._width = w
-        self._inv_var = 1.0 / w**2
 
     @property
     def size(self) -> int:
@@ -436,38 +466,11 @@ class MovingGaussian(_StateIndexed, BaseFeature):
         """``gauss(object j)`` per object."""
         return tuple(f"gauss(object {j})" for j in range(self.size))
 
-    def _centers(self, T: int) -> Array:
+    def _bump_centers(self, T: int) -> Array:
+        """The objects' centres at steps ``0..T``, ``[T + 1, m, D]``; ``T`` may not exceed :attr:`horizon`."""
         if T > self.horizon:
             raise ValueError(f"{self!r}: positions cover T <= {self.horizon} steps, got a trajectory with T={T}")
         return self._positions[: T + 1]
-
-    def value(self, X: Array, U: Array) -> Array:
-        """Bump values, batched: ``[..., T + 1, m]``.
-
-        :param X: states ``[..., T + 1, nx]``.
-        :param U: controls ``[..., T, nu]`` (unused).
-        :return: values ``[..., T + 1, m]``.
-        """
-        Xa, Ua = check_trajectory(X, U)
-        self._check_nx(Xa.shape[-1])
-        f, _, _ = gaussian_bumps(Xa[..., list(self._indices)], self._centers(Ua.shape[-2]), self._inv_var)
-        return f
-
-    def evaluate(self, X: Array, U: Array) -> FeatureDerivatives:
-        """Bump values and exact derivatives.
-
-        :param X: states ``[T + 1, nx]``.
-        :param U: controls ``[T, nu]``.
-        :return: the derivative block (no control dependence).
-        """
-        Xa, _, T, ndx, nu = self._dims(X, U)
-        out = _zeros(T, self.size, ndx, nu)
-        f, grad, hess = gaussian_bumps(Xa[:, list(self._indices)], self._centers(T), self._inv_var)
-        ti = np.array(self._tangent)
-        out.f[:] = f
-        out.fx[:, :, ti] = grad
-        out.fxx[:, :, ti[:, None], ti[None, :]] = hess
-        return out
 
     def __repr__(self) -> str:
         return f"MovingGaussian(indices={self._indices}, objects={self.size}, T_max={self.horizon})"
@@ -717,3 +720,46 @@ def feature_labels(features: Sequence[Feature]) -> tuple[str, ...]:
     :return: ``"<block>:<label>"`` per scalar feature.
     """
     return tuple(f"{i}:{label}" for i, feat in enumerate(features) for label in feat.labels)
+
+
+# ---------------------------------------------------------------------------------------------- demo batches
+@dataclass
+class FeatureBatch:
+    """Feature derivatives along one :class:`~sb3_gps.ioc.likelihood.DemoBatch`, feature axis after time.
+
+    Laid out like the tangents of :func:`~sb3_gps.ioc.likelihood.laplace_jvp`, so for a linear cost the
+    Appendix A directions of the weights are exactly these arrays.
+
+    :param batch: the demos.
+    :param fx: state gradients ``[N, T + 1, K, ndx]``.
+    :param fu: control gradients ``[N, T, K, nu]``.
+    :param fxx: state Hessians ``[N, T + 1, K, ndx, ndx]``.
+    :param fuu: control Hessians ``[N, T, K, nu, nu]``.
+    :param fux: mixed Hessians ``[N, T, K, nu, ndx]``.
+    """
+
+    batch: DemoBatch
+    fx: Array
+    fu: Array
+    fxx: Array
+    fuu: Array
+    fux: Array
+
+
+def stack_features(features: Sequence[Feature], batch: DemoBatch) -> FeatureBatch:
+    """Evaluate feature blocks along every demo of a batch and stack them.
+
+    :param features: the feature blocks.
+    :param batch: the demos.
+    :return: the stacked derivatives.
+    """
+    ndx, nu = batch.A.shape[-1], batch.B.shape[-1]
+    per_demo = [evaluate_features(features, batch.X[n], batch.U[n], ndx, nu) for n in range(batch.size)]
+    return FeatureBatch(
+        batch=batch,
+        fx=np.stack([d.fx for d in per_demo]),
+        fu=np.stack([d.fu for d in per_demo]),
+        fxx=np.stack([d.fxx for d in per_demo]),
+        fuu=np.stack([d.fuu for d in per_demo]),
+        fux=np.stack([d.fux for d in per_demo]),
+    )

@@ -38,9 +38,8 @@ from scipy.linalg import cho_factor, cho_solve
 
 from sb3_gps.costs.base import Array, BaseCost, CostDerivatives, check_trajectory
 from sb3_gps.dynamics.base import Dynamics
-from sb3_gps.ioc.features import Feature, evaluate_features, feature_labels
+from sb3_gps.ioc.features import Feature, FeatureBatch, evaluate_features, feature_labels, stack_features
 from sb3_gps.ioc.likelihood import CostExpansion, DemoBatch, laplace_pass, laplace_vjp, prepare_demos
-from sb3_gps.ioc.linear import FeatureBatch, stack_features
 
 
 def _kernel_to(P: Array, F: Array, lam: Array, beta: float, noise: float) -> tuple[Array, Array]:

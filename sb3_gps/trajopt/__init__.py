@@ -1,28 +1,34 @@
 """Trajectory optimization: iLQG with control limits, soft-optimal linear-Gaussian controllers, and MPC."""
 
+from sb3_gps.trajopt.backward_pass import BackwardPassResult, backward_pass
+from sb3_gps.trajopt.box_qp import BoxQPResult, box_qp
 from sb3_gps.trajopt.controller import LinearGaussianController, TrajectoryMarginals
-from sb3_gps.trajopt.ilqg import (
-    ILQG,
-    BackwardPassResult,
-    BoxQPResult,
-    ILQGIteration,
-    ILQGResult,
-    ILQGTiming,
-    box_qp,
-)
+from sb3_gps.trajopt.covariance_pass import CovariancePassResult, covariance_pass, solve_covariance_care
+from sb3_gps.trajopt.ilqg import ILQG, ILQGIteration, ILQGResult, ILQGSettings, ILQGTiming
+from sb3_gps.trajopt.line_search import LineSearchResult, line_search
 from sb3_gps.trajopt.mpc import MPC, MPCPolicy, MPCResult
+from sb3_gps.trajopt.policy_kl import PolicyKLPenalty, gaussian_kl
 
 __all__ = [
     "ILQG",
     "MPC",
     "BackwardPassResult",
     "BoxQPResult",
+    "CovariancePassResult",
     "ILQGIteration",
     "ILQGResult",
+    "ILQGSettings",
     "ILQGTiming",
+    "LineSearchResult",
     "LinearGaussianController",
     "MPCPolicy",
     "MPCResult",
+    "PolicyKLPenalty",
     "TrajectoryMarginals",
+    "backward_pass",
     "box_qp",
+    "covariance_pass",
+    "gaussian_kl",
+    "line_search",
+    "solve_covariance_care",
 ]

@@ -162,6 +162,37 @@ class LinearGaussianController:
             raise ValueError("cov must be positive definite at every step") from err
         return cls(X_ref, U_ref, K, k, chol, state_diff=state_diff, control_bounds=control_bounds)
 
+    def scaled(self, factor: float) -> LinearGaussianController:
+        """The same controller with its action covariance multiplied by ``factor``.
+
+        The Cholesky factors are multiplied by ``sqrt(factor)``. For a soft-optimal controller
+        (``cov = temperature * Q_uu^{-1}``) this is the controller of ``factor`` times the temperature, without
+        another backward pass.
+
+        :param factor: the (non-negative, finite) covariance multiplier.
+        :return: the new controller (same reference, gains, state difference and bounds).
+        :raises ValueError: if ``factor`` is negative or not finite.
+        """
+        if not (factor >= 0.0 and math.isfinite(factor)):
+            raise ValueError(f"factor must be non-negative and finite, got {factor}")
+        return LinearGaussianController(
+            self._X_ref, self._U_ref, self._K, self._k, self._chol * math.sqrt(factor), self._state_diff, self._bounds
+        )
+
+    def recentered(self, X_ref: ArrayLike, U_ref: ArrayLike) -> LinearGaussianController:
+        """The controller around a new nominal ``(X_ref, U_ref)`` with ``k = 0``; gains and covariance are kept.
+
+        Meant for a noise-free rollout of this controller (states and applied actions): along it the new
+        mean action ``U_ref[t] + K[t] (x_t ⊖ X_ref[t]) = U_ref[t]`` is the action the old controller applied,
+        so the feedforward ``k`` is absorbed into the nominal and the rollout becomes the reference.
+
+        :param X_ref: the new reference states ``[T + 1, nx]``.
+        :param U_ref: the new reference controls ``[T, nu]``.
+        :return: the recentred controller (same state difference and bounds).
+        :raises ValueError: on shapes that do not match the gains.
+        """
+        return LinearGaussianController(X_ref, U_ref, self._K, None, self._chol, self._state_diff, self._bounds)
+
     # ------------------------------------------------------------------ properties
     @property
     def horizon(self) -> int:
@@ -320,19 +351,29 @@ class LinearGaussianController:
         diff = ua - self.mean(t, x)
         return self._gauss_log_prob(diff[..., None, :], slice(t, t + 1))[..., 0]
 
-    def trajectory_mean(self, X: ArrayLike) -> Array:
-        """Mean actions along whole trajectories, vectorized over time.
+    def trajectory_mean(self, X: ArrayLike, steps: int | None = None) -> Array:
+        """Mean actions along whole trajectories, vectorized over time (not clipped).
 
-        :param X: states ``[..., T + 1, nx]`` or ``[..., T, nx]``.
-        :return: mean actions ``[..., T, nu]``.
-        :raises ValueError: on wrong shapes.
+        :param X: states ``[..., T + 1, nx]`` or ``[..., T, nx]``; with ``steps``, ``[..., L, nx]`` with
+            ``L >= steps``.
+        :param steps: how many leading steps to evaluate (default: the horizon ``T``), e.g. the part of a
+            rollout that stays where the controller's feedback is meaningful.
+        :return: mean actions ``U_ref[t] + k[t] + K[t] (x_t ⊖ X_ref[t])``, ``[..., steps, nu]``.
+        :raises ValueError: on wrong shapes or ``steps`` outside ``1 .. T``.
         """
         Xa = self._check_state(X)
-        if Xa.ndim < 2 or Xa.shape[-2] not in (self._T, self._T + 1):
-            raise ValueError(f"X must have shape [..., T+1 or T, nx] with T={self._T}, got {Xa.shape}")
-        Xt = Xa[..., : self._T, :]
-        dx = self._deviation(self._X_ref[: self._T], Xt)
-        return self._U_ref + self._k + np.einsum("tij,...tj->...ti", self._K, dx)
+        if steps is None:
+            n = self._T
+            if Xa.ndim < 2 or Xa.shape[-2] not in (self._T, self._T + 1):
+                raise ValueError(f"X must have shape [..., T+1 or T, nx] with T={self._T}, got {Xa.shape}")
+        else:
+            n = int(steps)
+            if not 1 <= n <= self._T:
+                raise ValueError(f"steps must be in [1, T={self._T}], got {steps}")
+            if Xa.ndim < 2 or Xa.shape[-2] < n:
+                raise ValueError(f"X must have shape [..., >= {n}, nx] for steps={n}, got {Xa.shape}")
+        dx = self._deviation(self._X_ref[:n], Xa[..., :n, :])
+        return self._U_ref[:n] + self._k[:n] + np.einsum("tij,...tj->...ti", self._K[:n], dx)
 
     def trajectory_log_prob(self, X: ArrayLike, U: ArrayLike) -> Array:
         """Per-step action log-densities along whole trajectories (unclipped Gaussian).

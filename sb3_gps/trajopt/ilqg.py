@@ -2,42 +2,21 @@
 
 The algorithm follows Tassa, Erez & Todorov (2012), "Synthesis and stabilization of complex behaviors
 through online trajectory optimization" (IROS), for regularization and line search, and Tassa, Mansard &
-Todorov (2014), "Control-limited differential dynamic programming" (ICRA), for control limits:
+Todorov (2014), "Control-limited differential dynamic programming" (ICRA), for control limits. It is split
+as MuJoCo MPC splits ``planners/ilqg/``: this module holds the solver loop and its settings
+(:class:`ILQGSettings`, MJPC's ``settings.h``); the pieces it calls are pure functions in their own modules.
 
-* **Backward pass** on the linearized dynamics ``A_t, B_t`` (from ``dynamics.linearize``) and the cost
-  expansion (from ``cost.evaluate``), in tangent-space deviations::
-
-      Q_x  = l_x  + A^T V_x'          Q_u  = l_u  + B^T V_x'
-      Q_xx = l_xx + A^T V_xx' A       Q_uu = l_uu + B^T V_xx' B       Q_ux = l_ux + B^T V_xx' A
-
-  regularized on the value function (Tassa 2012 eq. 10)::
-
-      Q~_uu = l_uu + B^T (V_xx' + mu I) B        Q~_ux = l_ux + B^T (V_xx' + mu I) A
-
-  gains ``k = -Q~_uu^{-1} Q_u``, ``K = -Q~_uu^{-1} Q~_ux`` and the value update with the unregularized
-  ``Q`` (Tassa 2012 eq. 11)::
-
-      V_x  = Q_x  + K^T Q_uu k + K^T Q_u  + Q_ux^T k
-      V_xx = Q_xx + K^T Q_uu K + K^T Q_ux + Q_ux^T K
-
-  ``Q~_uu`` is tested for positive definiteness with a Cholesky factorization; on failure the pass is
-  restarted with a larger ``mu``.
-* **Control limits** (when ``dynamics.control_bounds`` is not ``None``): every commanded control is
-  clipped to the bounds before it enters the cost and the dynamics. In the backward pass ``k`` solves
-  the box QP ``min_k 1/2 k^T Q~_uu k + k^T Q_u`` s.t. ``lower - u_t <= k <= upper - u_t`` with the
-  projected-Newton solver of Tassa 2014 (:func:`box_qp`, warm-started from the previous iteration's
-  ``k``), and ``K``'s rows of clamped controls are zero (``K_f = -Q~_ff^{-1} Q~_fx`` on the free ones).
-  The QP is only solved where the unconstrained ``k`` violates the box (elsewhere that ``k`` is the QP's
-  solution). ``box_qp=False`` selects the cheaper clamp-and-zero approximation instead (clip the
-  unconstrained ``k`` and zero the feedback rows of the clipped controls).
-* **Line search**: candidates ``u_t = clip(U_t + alpha k_t + K_t (x_t ⊖ X_t))`` for
-  ``alphas = 10 ** linspace(0, -3, 11)`` are rolled out *batched* with one call of
-  ``dynamics.rollout_feedback`` per chunk of ``line_search_batch`` alphas (largest first; the next chunk
-  is only tried if none in the chunk is accepted), one policy per candidate so that multithreaded
-  dynamics simulate each candidate start to finish on one thread, costed with one batched ``cost.value`` call, and the
-  largest alpha whose ratio ``z = (J - J_new) / -dV(alpha)`` exceeds ``c1`` is accepted, with
-  ``dV(alpha) = alpha sum_t k^T Q_u + alpha^2 / 2 sum_t k^T Q_uu k``. Candidates with non-finite states,
-  controls or cost are rejected.
+* **Expansion** (:meth:`ILQG.expand`): the linearized dynamics ``A_t, B_t`` (from ``dynamics.linearize``)
+  and the cost expansion (from ``cost.evaluate``) along the nominal trajectory, in tangent-space
+  deviations.
+* **Backward pass** (:func:`~sb3_gps.trajopt.backward_pass.backward_pass`): the Riccati recursion on the
+  value function regularized by ``mu`` (Tassa 2012 eqs. 10-11), with the control-limited step of Tassa 2014
+  (:func:`~sb3_gps.trajopt.box_qp.box_qp`) when ``dynamics.control_bounds`` is not ``None``. Every
+  commanded control is clipped to the bounds before it enters the cost and the dynamics. A pass whose
+  ``Q~_uu`` is not positive definite is restarted with a larger ``mu``.
+* **Line search** (:func:`~sb3_gps.trajopt.line_search.line_search`): the candidates
+  ``u_t = clip(U_t + alpha k_t + K_t (x_t ⊖ X_t))`` for Tassa's ``alphas`` are rolled out in batches and
+  the largest alpha whose ratio of actual to predicted decrease exceeds ``c1`` is accepted.
 * **Regularization schedule** (Tassa 2012 §II-F), with ``Delta`` starting at 1::
 
       increase:  Delta <- max(Delta_0, Delta * Delta_0),   mu <- max(mu_min, mu * Delta)
@@ -47,7 +26,8 @@ Todorov (2014), "Control-limited differential dynamic programming" (ICRA), for c
   solver stops (``converged=False``) once ``mu > mu_max``.
 * **Convergence**: the gradient test of Tassa's reference implementation, ``mean_t max_i |k_ti| /
   (|u_ti| + 1) < tol_grad`` while ``mu < grad_check_mu``, or an accepted step with relative cost
-  decrease ``(J - J_new) / |J| < tol_rel_cost``.
+  decrease ``(J - J_new) / |J| < tol_rel_cost``, or a failed line search whose full step predicts a
+  decrease below ``tol_rel_cost * |J|``.
 * **Soft optimality** (thesis §3.4): after the last iteration one more backward pass at the final
   nominal trajectory (unregularized when possible) gives the controller
   ``q(u | x) = N(U + K (x ⊖ X), temperature * Q_uu^{-1})``. Its reference is the final nominal trajectory
@@ -60,174 +40,145 @@ from __future__ import annotations
 import logging
 import math
 import time
-from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from collections.abc import Sequence
+from dataclasses import dataclass, field, fields, replace
+from functools import partial
+from typing import Any
 
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
-from scipy.linalg import lapack
+from numpy.typing import ArrayLike
 
 from sb3_gps.costs.base import Cost, CostDerivatives
 from sb3_gps.dynamics.base import Array, Dynamics
+from sb3_gps.trajopt.backward_pass import BackwardPassResult, BoxQPSolver, backward_pass, symmetrize
+from sb3_gps.trajopt.box_qp import BoxQPResult, box_qp
 from sb3_gps.trajopt.controller import LinearGaussianController
+from sb3_gps.trajopt.line_search import LineSearchResult, acceptance_ratio, line_search
+
+__all__ = [
+    "ILQG",
+    "BackwardPassResult",
+    "BoxQPResult",
+    "ILQGIteration",
+    "ILQGResult",
+    "ILQGSettings",
+    "ILQGTiming",
+    "box_qp",
+]
 
 logger = logging.getLogger(__name__)
 
-StateDiff = Callable[[Array, Array], Array]
-BoolArray = NDArray[np.bool_]
+
+# ---------------------------------------------------------------------------------------------- settings
+def _tassa_alphas() -> tuple[float, ...]:
+    return tuple(float(a) for a in 10.0 ** np.linspace(0.0, -3.0, 11))
 
 
-# ---------------------------------------------------------------------------------------------- box QP
-@dataclass
-class BoxQPResult:
-    """Solution of :func:`box_qp`.
+@dataclass(frozen=True)
+class ILQGSettings:
+    """Every constant and switch of :class:`ILQG` (MuJoCo MPC's ``planners/ilqg/settings.h``).
 
-    :param x: the minimizer ``[n]``.
-    :param free: boolean mask ``[n]`` of the dimensions not clamped at a bound.
-    :param status: termination code of Tassa 2014's solver: ``-1`` Hessian not positive definite,
-        ``0`` no descent direction, ``1`` iteration limit, ``2`` line search failed, ``4`` relative
-        improvement below tolerance, ``5`` gradient below tolerance, ``6`` all dimensions clamped.
-    :param iterations: Newton iterations taken.
+    The defaults are Tassa's where he gives one. The soft controller's ``temperature`` is not a setting: it
+    is the scale of the problem's cost, which the GPS algorithms calibrate per run (see :class:`ILQG`).
+
+    :param mu_init: initial regularization ``mu`` of every solve (default 1, as Tassa's reference
+        implementation; use 0 for a plain Newton/Riccati step on well-conditioned problems).
+    :param mu_min: ``mu`` below which it is reset to 0, and its smallest nonzero value (default 1e-6,
+        Tassa 2012).
+    :param mu_max: ``mu`` above which the solver gives up (default 1e10, Tassa's implementation).
+    :param delta_0: regularization growth factor ``Delta_0`` (default 2, Tassa 2012).
+    :param c1: acceptance threshold on ``z = actual / expected`` reduction (default 0, Tassa 2012: any
+        actual decrease along a descent direction is accepted).
+    :param alphas: line-search step sizes, stored largest first (default ``10 ** linspace(0, -3, 11)``,
+        Tassa 2012).
+    :param line_search_batch: how many alphas are rolled out per batched call (default 4: the first call
+        covers alphas 1 .. 0.13, which is where most steps are accepted; the remaining 7 are only rolled
+        out if none of those is, so a typical iteration costs 4 rollouts instead of 11).
+    :param line_search_from_last: start each line search one alpha above the previous iteration's
+        accepted one instead of at 1 (default ``False``: Tassa 2012's order). On contact-rich systems the
+        accepted alpha stays small for many iterations (about 0.01 on Walker2d) and starting at 1 rolls
+        out most of the 11 candidates every iteration; this departure saves some of those rollouts, but
+        alpha can then grow by only one step per iteration.
+    :param tol_rel_cost: stop when an accepted step decreases the cost by less than this fraction of
+        ``|J|``, or when the line search fails and the full step's predicted decrease is below it
+        (default 1e-7, relative version of Tassa's ``tolFun``).
+    :param tol_grad: stop when ``mean_t max_i |k_ti| / (|u_ti| + 1)`` falls below this (default 1e-4,
+        Tassa's ``tolGrad``) ...
+    :param grad_check_mu: ... while ``mu`` is below this (default 1e-5, Tassa's implementation: a small
+        ``k`` under heavy regularization says nothing about optimality).
+    :param box_qp: solve the control-limited QP of Tassa 2014 in the backward pass (default ``True``);
+        ``False`` clips the unconstrained ``k`` and zeros the feedback of clipped controls instead.
+    :param box_qp_max_iter: :func:`~sb3_gps.trajopt.box_qp.box_qp` Newton iteration limit (default 100).
+    :param box_qp_min_grad: box-QP tolerance on the free gradient's norm (default 1e-8).
+    :param box_qp_min_rel_improve: box-QP tolerance on the relative objective improvement (default 1e-8).
+    :param box_qp_step_dec: backtracking factor of the box QP's Armijo search (default 0.6).
+    :param box_qp_min_step: smallest box-QP step before its line search gives up (default 1e-22).
+    :param box_qp_armijo: the box QP's Armijo sufficient-decrease constant (default 0.1). The six box-QP
+        defaults are those of Tassa 2014's ``boxQP.m``.
+    :param fd_eps: ``eps`` passed to ``dynamics.linearize`` (default 1e-6).
+    :param fd_centered: ``centered`` passed to ``dynamics.linearize`` (default ``False``: one-sided
+        differences cost half as many rollouts).
+    :raises ValueError: if a constant is out of range.
     """
 
-    x: Array
-    free: BoolArray
-    status: int
-    iterations: int
+    mu_init: float = 1.0
+    mu_min: float = 1e-6
+    mu_max: float = 1e10
+    delta_0: float = 2.0
+    c1: float = 0.0
+    alphas: tuple[float, ...] = field(default_factory=_tassa_alphas)
+    line_search_batch: int = 4
+    line_search_from_last: bool = False
+    tol_rel_cost: float = 1e-7
+    tol_grad: float = 1e-4
+    grad_check_mu: float = 1e-5
+    box_qp: bool = True
+    box_qp_max_iter: int = 100
+    box_qp_min_grad: float = 1e-8
+    box_qp_min_rel_improve: float = 1e-8
+    box_qp_step_dec: float = 0.6
+    box_qp_min_step: float = 1e-22
+    box_qp_armijo: float = 0.1
+    fd_eps: float = 1e-6
+    fd_centered: bool = False
 
-
-def box_qp(
-    H: Array,
-    g: Array,
-    lower: Array,
-    upper: Array,
-    x0: Array | None = None,
-    *,
-    max_iter: int = 100,
-    min_grad: float = 1e-8,
-    min_rel_improve: float = 1e-8,
-    step_dec: float = 0.6,
-    min_step: float = 1e-22,
-    armijo: float = 0.1,
-) -> BoxQPResult:
-    """Minimize ``1/2 x^T H x + g^T x`` subject to ``lower <= x <= upper`` (projected Newton).
-
-    A port of ``boxQP.m`` from Tassa, Mansard & Todorov (2014): Newton steps on the free subspace, with
-    dimensions clamped when they sit on a bound and the gradient pushes outward, and an Armijo line
-    search along the projected path. The defaults are that implementation's.
-
-    :param H: positive-definite Hessian ``[n, n]``.
-    :param g: gradient ``[n]``.
-    :param lower: lower bounds ``[n]`` (may be ``-inf``).
-    :param upper: upper bounds ``[n]`` (may be ``inf``).
-    :param x0: warm start (clipped into the box); ``None`` starts at the box's midpoint (0 where a side
-        is unbounded).
-    :param max_iter: Newton iteration limit (100).
-    :param min_grad: stop when the free gradient's norm falls below this (1e-8).
-    :param min_rel_improve: stop when the relative objective improvement falls below this (1e-8).
-    :param step_dec: backtracking factor of the Armijo search (0.6).
-    :param min_step: smallest step before the line search gives up (1e-22).
-    :param armijo: Armijo sufficient-decrease constant (0.1).
-    :return: the solution and termination status.
-    """
-    n = g.shape[0]
-    if x0 is None:
-        # -inf + inf is NaN for a doubly unbounded dimension; those start at 0 like one-sided ones.
-        with np.errstate(invalid="ignore"):
-            mid = 0.5 * (lower + upper)
-        x = np.where(np.isfinite(mid), mid, 0.0)
-    else:
-        x = np.array(x0, dtype=np.float64)
-    x = np.clip(x, lower, upper)
-    value = float(x @ g + 0.5 * x @ H @ x)
-    clamped = np.zeros(n, dtype=bool)
-    free = np.ones(n, dtype=bool)
-    chol_free: Array | None = None
-    status = 0
-    old_value = 0.0
-    it = 0
-    for it in range(max_iter):  # noqa: B007 (``it`` is reported)
-        if it > 0 and (old_value - value) < min_rel_improve * abs(old_value):
-            status = 4
-            break
-        old_value = value
-        grad = g + H @ x
-        old_clamped = clamped
-        clamped = ((x == lower) & (grad > 0.0)) | ((x == upper) & (grad < 0.0))
-        free = ~clamped
-        if clamped.all():
-            status = 6
-            break
-        if it == 0 or np.any(old_clamped != clamped) or chol_free is None:
-            chol_free, info = lapack.dpotrf(H[np.ix_(free, free)], lower=1, clean=1)
-            if info != 0:
-                status = -1
-                break
-        if np.linalg.norm(grad[free]) < min_grad:
-            status = 5
-            break
-        # Newton step on the free dims with the clamped dims held at their bounds.
-        grad_clamped = g + H @ (x * clamped)
-        search = np.zeros(n)
-        sol, _ = lapack.dpotrs(chol_free, grad_clamped[free], lower=1)
-        search[free] = -sol - x[free]
-        sdotg = float(search @ grad)
-        if sdotg >= 0.0:
-            # Numerically no descent left (status 0). H is positive definite here, so the current point is
-            # optimal to round-off; callers may accept it (Tassa's code treats it as a failure).
-            break
-        step = 1.0
-        x_new = np.clip(x + step * search, lower, upper)
-        v_new = float(x_new @ g + 0.5 * x_new @ H @ x_new)
-        while (v_new - value) / (step * sdotg) < armijo:
-            step *= step_dec
-            x_new = np.clip(x + step * search, lower, upper)
-            v_new = float(x_new @ g + 0.5 * x_new @ H @ x_new)
-            if step < min_step:
-                status = 2
-                break
-        x, value = x_new, v_new
-    else:
-        status = 1
-    return BoxQPResult(x=x, free=free, status=status, iterations=it + 1)
+    def __post_init__(self) -> None:
+        # Plain Python scalars whatever the caller passed (ints, numpy scalars), as the solver always stored
+        # them, and the alphas largest first. (The annotations are strings: ``from __future__``.)
+        kinds = {"float": float, "int": int, "bool": bool}
+        for f in fields(self):
+            kind = kinds.get(str(f.type))
+            if kind is not None:
+                object.__setattr__(self, f.name, kind(getattr(self, f.name)))
+        alphas = np.asarray(self.alphas, dtype=float)
+        if alphas.ndim != 1 or alphas.size == 0 or np.any(alphas <= 0.0):
+            raise ValueError(f"alphas must be a non-empty sequence of positive numbers, got {self.alphas}")
+        object.__setattr__(self, "alphas", tuple(float(a) for a in np.sort(alphas)[::-1]))
+        if self.mu_init < 0.0 or self.mu_min <= 0.0 or self.mu_max <= self.mu_min:
+            raise ValueError(
+                f"need mu_init >= 0, mu_min > 0 and mu_max > mu_min, got {self.mu_init}, {self.mu_min}, {self.mu_max}"
+            )
+        if self.delta_0 <= 1.0:
+            raise ValueError(f"delta_0 must exceed 1, got {self.delta_0}")
+        if not math.isfinite(self.c1):
+            raise ValueError(f"c1 must be finite, got {self.c1}")
+        if self.line_search_batch < 1:
+            raise ValueError(f"line_search_batch must be >= 1, got {self.line_search_batch}")
+        for name in ("tol_rel_cost", "tol_grad", "grad_check_mu", "box_qp_min_grad", "box_qp_min_rel_improve"):
+            if not getattr(self, name) >= 0.0:
+                raise ValueError(f"{name} must be >= 0, got {getattr(self, name)}")
+        if self.box_qp_max_iter < 1:
+            raise ValueError(f"box_qp_max_iter must be >= 1, got {self.box_qp_max_iter}")
+        if not (0.0 < self.box_qp_step_dec < 1.0 and 0.0 < self.box_qp_armijo < 1.0):
+            raise ValueError(
+                f"box_qp_step_dec and box_qp_armijo must lie in (0, 1), got {self.box_qp_step_dec}, "
+                f"{self.box_qp_armijo}"
+            )
+        if not (self.box_qp_min_step > 0.0 and self.fd_eps > 0.0):
+            raise ValueError(f"box_qp_min_step and fd_eps must be > 0, got {self.box_qp_min_step}, {self.fd_eps}")
 
 
 # ---------------------------------------------------------------------------------------------- results
-@dataclass
-class BackwardPassResult:
-    """Output of :meth:`ILQG.backward_pass`.
-
-    :param K: feedback gains ``[T, nu, ndx]``.
-    :param k: feedforward steps ``[T, nu]``.
-    :param Vx: value gradients ``[T + 1, ndx]`` (entry ``T`` is the final cost's).
-    :param Vxx: value Hessians ``[T + 1, ndx, ndx]``.
-    :param Quu: unregularized ``Q_uu`` ``[T, nu, nu]``.
-    :param Quu_reg: regularized ``Q~_uu`` ``[T, nu, nu]`` (equal to ``Quu`` when ``mu == 0``).
-    :param dV: ``(sum_t k^T Q_u, 1/2 sum_t k^T Q_uu k)``; the expected change for step ``alpha`` is
-        ``alpha * dV[0] + alpha**2 * dV[1]``.
-    :param clamped: boolean mask ``[T, nu]`` of controls clamped by the box QP.
-    :param mu: the regularization used.
-    """
-
-    K: Array
-    k: Array
-    Vx: Array
-    Vxx: Array
-    Quu: Array
-    Quu_reg: Array
-    dV: tuple[float, float]
-    clamped: BoolArray
-    mu: float
-
-    def expected_change(self, alpha: float | Array) -> float | Array:
-        """The quadratic model's predicted cost change ``dV(alpha)`` (negative for a descent step).
-
-        :param alpha: step size(s).
-        :return: ``alpha * dV[0] + alpha**2 * dV[1]``.
-        """
-        return alpha * self.dV[0] + alpha**2 * self.dV[1]
-
-
 @dataclass
 class ILQGIteration:
     """Statistics of one iLQG iteration (one successful backward pass plus its line search).
@@ -339,39 +290,46 @@ class _TotalCost:
         )
 
 
-class _CandidatePolicy:
-    """Line-search policy for one step size: ``U_t + alpha k_t + K_t (x ⊖ X_t)``, clipped."""
-
-    def __init__(
-        self,
-        X: Array,
-        U: Array,
-        K: Array,
-        k: Array,
-        alpha: float,
-        state_diff: StateDiff,
-        bounds: tuple[Array, Array] | None,
-    ) -> None:
-        self._X, self._K = X, K
-        # The feedforward part U_t + alpha k_t for all t at once.
-        self._u_ff = U + alpha * k
-        self._state_diff = state_diff
-        self._bounds = bounds
-
-    @property
-    def horizon(self) -> int:
-        return self._u_ff.shape[0]
-
-    def act(self, t: int, x: Array, noise: Array | None = None) -> Array:
-        dx = self._state_diff(self._X[t], x)
-        u = self._u_ff[t] + dx @ self._K[t].T
-        if self._bounds is not None:
-            u = np.clip(u, self._bounds[0], self._bounds[1])
-        return u
+def _qp_solver(settings: ILQGSettings) -> BoxQPSolver | None:
+    """The backward pass's box-QP solver with the settings' tolerances, or ``None`` for clamp-and-zero."""
+    if not settings.box_qp:
+        return None
+    return partial(
+        box_qp,
+        max_iter=settings.box_qp_max_iter,
+        min_grad=settings.box_qp_min_grad,
+        min_rel_improve=settings.box_qp_min_rel_improve,
+        step_dec=settings.box_qp_step_dec,
+        min_step=settings.box_qp_min_step,
+        armijo=settings.box_qp_armijo,
+    )
 
 
-def _symmetrize(M: Array) -> Array:
-    return 0.5 * (M + np.swapaxes(M, -1, -2))
+def _iteration_record(
+    it: int,
+    J: float,
+    bp: BackwardPassResult,
+    ls: LineSearchResult,
+    alphas: Array,
+    grad_norm: float,
+    failures: int,
+) -> ILQGIteration:
+    """The statistics of an iteration that ran a line search (see :class:`ILQGIteration`)."""
+    clamped = int(bp.clamped.sum())
+    if ls.index is None:
+        # The predicted decrease of the smallest alpha tried, and the best candidate's actual one.
+        expected = -float(bp.expected_change(float(alphas[min(ls.rolled_out, alphas.size) - 1])))
+        best = float(np.min(ls.costs))
+        return ILQGIteration(
+            it, J, bp.mu, None, expected, J - best, None, grad_norm, failures, ls.rolled_out, ls.invalid, clamped
+        )
+    alpha = float(alphas[ls.index])
+    J_new = float(ls.costs[ls.index])
+    expected = -float(bp.expected_change(alpha))
+    ratio = acceptance_ratio(J, J_new, expected)
+    return ILQGIteration(
+        it, J_new, bp.mu, alpha, expected, J - J_new, ratio, grad_norm, failures, ls.rolled_out, ls.invalid, clamped
+    )
 
 
 # ---------------------------------------------------------------------------------------------- iLQG
@@ -379,111 +337,102 @@ class ILQG:
     """iLQG trajectory optimizer on a :class:`~sb3_gps.dynamics.base.Dynamics` and a
     :class:`~sb3_gps.costs.base.Cost` (see the module docstring for the algorithm).
 
+    The solver's constants are an :class:`ILQGSettings`. The keyword arguments named after its fields
+    override them (``None`` keeps the settings' value), so that ``ILQG(dyn, cost, mu_init=0.0)`` keeps
+    working; the box QP's line-search constants are set through ``settings`` only.
+
     :param dynamics: the system; its ``linearize``, ``rollout``, ``rollout_feedback``, ``state_diff`` and
         ``control_bounds`` are used.
     :param cost: the trajectory cost.
+    :param settings: the solver's constants; ``None`` means ``ILQGSettings()`` (Tassa's defaults).
     :param temperature: cost scale of the soft-optimal controller, ``cov = temperature * Q_uu^{-1}``
-        (default 1, the thesis' maximum-entropy objective); 0 gives a deterministic controller.
-    :param mu_init: initial regularization ``mu`` (default 1, as Tassa's reference implementation; use 0 for
-        a plain Newton/Riccati step on well-conditioned problems).
-    :param mu_min: ``mu`` below which it is reset to 0 (default 1e-6, Tassa 2012).
-    :param mu_max: ``mu`` above which the solver gives up (default 1e10, Tassa's implementation).
-    :param delta_0: regularization growth factor ``Delta_0`` (default 2, Tassa 2012).
-    :param c1: acceptance threshold on ``z = actual / expected`` reduction (default 0, Tassa 2012: any
-        actual decrease along a descent direction is accepted).
-    :param alphas: line-search step sizes, tried largest first; ``None`` means ``10 ** linspace(0, -3, 11)``
-        (Tassa 2012).
-    :param line_search_from_last: start each line search one alpha above the previous iteration's
-        accepted one instead of at 1 (default ``False``: Tassa 2012's order). On contact-rich systems the
-        accepted alpha stays small for many iterations (about 0.01 on Walker2d) and starting at 1 rolls
-        out most of the 11 candidates every iteration; this departure saves some of those rollouts, but
-        alpha can then grow by only one step per iteration.
-    :param line_search_batch: how many alphas are rolled out per batched call (default 4: the first call
-        covers alphas 1 .. 0.13, which is where most steps are accepted; the remaining 7 are only rolled
-        out if none of those is, so a typical iteration costs 4 rollouts instead of 11).
-    :param tol_rel_cost: stop when an accepted step decreases the cost by less than this fraction of
-        ``|J|``, or when the line search fails and the full step's predicted decrease is below it
-        (default 1e-7, relative version of Tassa's ``tolFun``).
-    :param tol_grad: stop when ``mean_t max_i |k_ti| / (|u_ti| + 1)`` falls below this (default 1e-4,
-        Tassa's ``tolGrad``) ...
-    :param grad_check_mu: ... while ``mu`` is below this (default 1e-5, Tassa's implementation: a small
-        ``k`` under heavy regularization says nothing about optimality).
-    :param box_qp: solve the control-limited QP of Tassa 2014 in the backward pass (default ``True``);
-        ``False`` clips the unconstrained ``k`` and zeros the feedback of clipped controls instead.
-    :param box_qp_max_iter: :func:`box_qp` iteration limit (default 100).
-    :param box_qp_min_grad: :func:`box_qp` gradient tolerance (default 1e-8).
-    :param box_qp_min_rel_improve: :func:`box_qp` relative-improvement tolerance (default 1e-8).
-    :param fd_eps: ``eps`` passed to ``dynamics.linearize`` (default 1e-6).
-    :param fd_centered: ``centered`` passed to ``dynamics.linearize`` (default ``False``: one-sided
-        differences cost half as many rollouts).
-    :raises ValueError: if a constant is out of range.
+        (default 1, the thesis' maximum-entropy objective); 0 gives a deterministic controller. It belongs to
+        the problem rather than to the solver's settings: the GPS algorithms calibrate it per run.
+    :param mu_init: overrides :attr:`ILQGSettings.mu_init`.
+    :param mu_min: overrides :attr:`ILQGSettings.mu_min`.
+    :param mu_max: overrides :attr:`ILQGSettings.mu_max`.
+    :param delta_0: overrides :attr:`ILQGSettings.delta_0`.
+    :param c1: overrides :attr:`ILQGSettings.c1`.
+    :param alphas: overrides :attr:`ILQGSettings.alphas` (any order; sorted largest first).
+    :param line_search_batch: overrides :attr:`ILQGSettings.line_search_batch`.
+    :param line_search_from_last: overrides :attr:`ILQGSettings.line_search_from_last`.
+    :param tol_rel_cost: overrides :attr:`ILQGSettings.tol_rel_cost`.
+    :param tol_grad: overrides :attr:`ILQGSettings.tol_grad`.
+    :param grad_check_mu: overrides :attr:`ILQGSettings.grad_check_mu`.
+    :param box_qp: overrides :attr:`ILQGSettings.box_qp`.
+    :param box_qp_max_iter: overrides :attr:`ILQGSettings.box_qp_max_iter`.
+    :param box_qp_min_grad: overrides :attr:`ILQGSettings.box_qp_min_grad`.
+    :param box_qp_min_rel_improve: overrides :attr:`ILQGSettings.box_qp_min_rel_improve`.
+    :param fd_eps: overrides :attr:`ILQGSettings.fd_eps`.
+    :param fd_centered: overrides :attr:`ILQGSettings.fd_centered`.
+    :raises ValueError: if a constant or the temperature is out of range.
     """
 
     def __init__(
         self,
         dynamics: Dynamics,
         cost: Cost,
+        settings: ILQGSettings | None = None,
         *,
         temperature: float = 1.0,
-        mu_init: float = 1.0,
-        mu_min: float = 1e-6,
-        mu_max: float = 1e10,
-        delta_0: float = 2.0,
-        c1: float = 0.0,
+        mu_init: float | None = None,
+        mu_min: float | None = None,
+        mu_max: float | None = None,
+        delta_0: float | None = None,
+        c1: float | None = None,
         alphas: Sequence[float] | None = None,
-        line_search_batch: int = 4,
-        line_search_from_last: bool = False,
-        tol_rel_cost: float = 1e-7,
-        tol_grad: float = 1e-4,
-        grad_check_mu: float = 1e-5,
-        box_qp: bool = True,
-        box_qp_max_iter: int = 100,
-        box_qp_min_grad: float = 1e-8,
-        box_qp_min_rel_improve: float = 1e-8,
-        fd_eps: float = 1e-6,
-        fd_centered: bool = False,
+        line_search_batch: int | None = None,
+        line_search_from_last: bool | None = None,
+        tol_rel_cost: float | None = None,
+        tol_grad: float | None = None,
+        grad_check_mu: float | None = None,
+        box_qp: bool | None = None,
+        box_qp_max_iter: int | None = None,
+        box_qp_min_grad: float | None = None,
+        box_qp_min_rel_improve: float | None = None,
+        fd_eps: float | None = None,
+        fd_centered: bool | None = None,
     ) -> None:
         if temperature < 0.0 or not math.isfinite(temperature):
             raise ValueError(f"temperature must be finite and >= 0, got {temperature}")
-        if mu_init < 0.0 or mu_min <= 0.0 or mu_max <= mu_min:
-            raise ValueError(f"need mu_init >= 0, mu_min > 0 and mu_max > mu_min, got {mu_init}, {mu_min}, {mu_max}")
-        if delta_0 <= 1.0:
-            raise ValueError(f"delta_0 must exceed 1, got {delta_0}")
-        if line_search_batch < 1:
-            raise ValueError(f"line_search_batch must be >= 1, got {line_search_batch}")
-        alpha_arr = 10.0 ** np.linspace(0.0, -3.0, 11) if alphas is None else np.asarray(alphas, float)
-        if alpha_arr.ndim != 1 or alpha_arr.size == 0 or np.any(alpha_arr <= 0.0):
-            raise ValueError(f"alphas must be a non-empty sequence of positive numbers, got {alphas}")
+        overrides: dict[str, Any] = {
+            "mu_init": mu_init,
+            "mu_min": mu_min,
+            "mu_max": mu_max,
+            "delta_0": delta_0,
+            "c1": c1,
+            "alphas": None if alphas is None else tuple(alphas),
+            "line_search_batch": line_search_batch,
+            "line_search_from_last": line_search_from_last,
+            "tol_rel_cost": tol_rel_cost,
+            "tol_grad": tol_grad,
+            "grad_check_mu": grad_check_mu,
+            "box_qp": box_qp,
+            "box_qp_max_iter": box_qp_max_iter,
+            "box_qp_min_grad": box_qp_min_grad,
+            "box_qp_min_rel_improve": box_qp_min_rel_improve,
+            "fd_eps": fd_eps,
+            "fd_centered": fd_centered,
+        }
+        base = ILQGSettings() if settings is None else settings
+        self.settings = replace(base, **{name: value for name, value in overrides.items() if value is not None})
         self.dynamics = dynamics
         self.cost = cost
         self.temperature = float(temperature)
-        self.mu_init = float(mu_init)
-        self.mu_min = float(mu_min)
-        self.mu_max = float(mu_max)
-        self.delta_0 = float(delta_0)
-        self.c1 = float(c1)
-        self.alphas = np.sort(alpha_arr)[::-1].copy()
-        self.line_search_batch = int(line_search_batch)
-        self.line_search_from_last = bool(line_search_from_last)
-        self.tol_rel_cost = float(tol_rel_cost)
-        self.tol_grad = float(tol_grad)
-        self.grad_check_mu = float(grad_check_mu)
-        self.box_qp = bool(box_qp)
-        self.box_qp_max_iter = int(box_qp_max_iter)
-        self.box_qp_min_grad = float(box_qp_min_grad)
-        self.box_qp_min_rel_improve = float(box_qp_min_rel_improve)
-        self.fd_eps = float(fd_eps)
-        self.fd_centered = bool(fd_centered)
+        self.alphas = np.asarray(self.settings.alphas, dtype=np.float64)
+        self._qp_solver = _qp_solver(self.settings)
 
     # ------------------------------------------------------------------ regularization schedule
     def _increase_mu(self, mu: float, delta: float) -> tuple[float, float]:
-        delta = max(self.delta_0, delta * self.delta_0)
-        return max(self.mu_min, mu * delta), delta
+        s = self.settings
+        delta = max(s.delta_0, delta * s.delta_0)
+        return max(s.mu_min, mu * delta), delta
 
     def _decrease_mu(self, mu: float, delta: float) -> tuple[float, float]:
-        delta = min(1.0 / self.delta_0, delta / self.delta_0)
+        s = self.settings
+        delta = min(1.0 / s.delta_0, delta / s.delta_0)
         mu = mu * delta
-        return (mu if mu > self.mu_min else 0.0), delta
+        return (mu if mu > s.mu_min else 0.0), delta
 
     # ------------------------------------------------------------------ expansions
     def expand(self, X: Array, U: Array, cost: Cost | None = None) -> tuple[Array, Array, CostDerivatives]:
@@ -502,7 +451,7 @@ class ILQG:
         cost = self.cost if cost is None else cost
         T = U.shape[0]
         ndx, nu = self.dynamics.ndx, self.dynamics.nu
-        A, B = self.dynamics.linearize(X, U, eps=self.fd_eps, centered=self.fd_centered)
+        A, B = self.dynamics.linearize(X, U, eps=self.settings.fd_eps, centered=self.settings.fd_centered)
         A = np.asarray(A, dtype=np.float64)
         B = np.asarray(B, dtype=np.float64)
         if A.shape != (T, ndx, ndx) or B.shape != (T, ndx, nu):
@@ -547,7 +496,7 @@ class ILQG:
         U: Array | None = None,
         k_warm: Array | None = None,
     ) -> BackwardPassResult | None:
-        """One regularized (and, with control bounds, box-constrained) backward pass.
+        """:func:`~sb3_gps.trajopt.backward_pass.backward_pass` with this solver's control bounds and box QP.
 
         :param A: state Jacobians ``[T, ndx, ndx]``.
         :param B: control Jacobians ``[T, ndx, nu]``.
@@ -560,202 +509,45 @@ class ILQG:
             step (the caller should increase ``mu``).
         :raises ValueError: on inconsistent shapes.
         """
-        T, ndx, nu = B.shape
-        if A.shape != (T, ndx, ndx):
-            raise ValueError(f"A must have shape {(T, ndx, ndx)}, got {A.shape}")
-        bounds = self.dynamics.control_bounds
-        if bounds is not None and U is None:
-            raise ValueError("the dynamics have control bounds: backward_pass needs the nominal U")
-        n = ndx + nu
-        F = np.concatenate((A, B), axis=2)  # [T, ndx, n]
-        FT = np.ascontiguousarray(np.swapaxes(F, 1, 2))  # [T, n, ndx]
-        # Cost Hessian and gradient in (x, u) blocks, built once for all t.
-        H = np.empty((T, n, n))
-        H[:, :ndx, :ndx] = derivs.lxx[:T]
-        H[:, ndx:, ndx:] = derivs.luu
-        H[:, ndx:, :ndx] = derivs.lux
-        H[:, :ndx, ndx:] = np.swapaxes(derivs.lux, 1, 2)
-        H = _symmetrize(H)
-        g = np.concatenate((derivs.lx[:T], derivs.lu), axis=1)
-        # mu B^T [A B] for all t: the regularization of the control rows of Q (Tassa 2012 eq. 10).
-        reg = mu * np.einsum("tiu,tij->tuj", B, F) if mu > 0.0 else None
-        lo = hi = None
-        if bounds is not None and U is not None:
-            lo = bounds[0] - U
-            hi = bounds[1] - U
-
-        Ks = np.zeros((T, nu, ndx))
-        ks = np.zeros((T, nu))
-        Vxs = np.empty((T + 1, ndx))
-        Vxxs = np.empty((T + 1, ndx, ndx))
-        Quus = np.empty((T, nu, nu))
-        Quus_reg = np.empty((T, nu, nu))
-        clamped_all = np.zeros((T, nu), dtype=bool)
-        Vx = np.array(derivs.lx[T], dtype=np.float64)
-        Vxx = _symmetrize(np.array(derivs.lxx[T], dtype=np.float64))
-        Vxs[T], Vxxs[T] = Vx, Vxx
-        dV1 = 0.0
-        dV2 = 0.0
-        rhs = np.empty((nu, 1 + ndx))
-        potrf, potrs = lapack.dpotrf, lapack.dpotrs
-        for t in range(T - 1, -1, -1):
-            FTt = FT[t]
-            Q = H[t] + (FTt @ Vxx) @ F[t]
-            q = g[t] + FTt @ Vx
-            Qx, Qu = q[:ndx], q[ndx:]
-            Qxx, Quu, Qux = Q[:ndx, :ndx], Q[ndx:, ndx:], Q[ndx:, :ndx]
-            if reg is not None:
-                Qu_rows = Q[ndx:] + reg[t]
-                Quu_r, Qux_r = Qu_rows[:, ndx:], Qu_rows[:, :ndx]
-            else:
-                Quu_r, Qux_r = Quu, Qux
-            chol, info = potrf(Quu_r, lower=1, clean=0)
-            if info != 0:
-                logger.debug("iLQG backward pass: Q_uu not positive definite at t=%d (mu=%g)", t, mu)
-                return None
-            rhs[:, 0] = Qu
-            rhs[:, 1:] = Qux_r
-            sol, _ = potrs(chol, rhs, lower=1)
-            k = -sol[:, 0]
-            K = -sol[:, 1:]
-            if lo is not None and hi is not None and (np.any(k < lo[t]) or np.any(k > hi[t])):
-                k, K, clamped = self._constrained_gains(Quu_r, Qux_r, Qu, k, lo[t], hi[t], k_warm, t)
-                if k is None or K is None:
-                    return None
-                clamped_all[t] = clamped
-            Quu_k = Quu @ k
-            Vx = Qx + K.T @ (Quu_k + Qu) + Qux.T @ k
-            KtQux = K.T @ Qux
-            Vxx = Qxx + K.T @ Quu @ K + KtQux + KtQux.T
-            Vxx = 0.5 * (Vxx + Vxx.T)
-            dV1 += float(k @ Qu)
-            dV2 += 0.5 * float(k @ Quu_k)
-            Ks[t], ks[t], Vxs[t], Vxxs[t] = K, k, Vx, Vxx
-            Quus[t], Quus_reg[t] = Quu, Quu_r
-        return BackwardPassResult(
-            K=Ks,
-            k=ks,
-            Vx=Vxs,
-            Vxx=Vxxs,
-            Quu=Quus,
-            Quu_reg=Quus_reg,
-            dV=(dV1, dV2),
-            clamped=clamped_all,
-            mu=mu,
+        d = derivs
+        return backward_pass(
+            A,
+            B,
+            d.lx,
+            d.lu,
+            d.lxx,
+            d.luu,
+            d.lux,
+            mu,
+            bounds=self.dynamics.control_bounds,
+            U=U,
+            k_warm=k_warm,
+            qp_solver=self._qp_solver,
         )
 
-    def _constrained_gains(
+    def _backward_with_restarts(
         self,
-        Quu_r: Array,
-        Qux_r: Array,
-        Qu: Array,
-        k_unc: Array,
-        lo: Array,
-        hi: Array,
-        k_warm: Array | None,
-        t: int,
-    ) -> tuple[Array | None, Array | None, BoolArray]:
-        """Control-limited ``k, K`` at one step (box QP of Tassa 2014, or clamp-and-zero).
-
-        :return: ``(k, K, clamped)``; ``k`` and ``K`` are ``None`` if the free-subspace Hessian was not
-            positive definite.
-        """
-        nu, ndx = Qux_r.shape
-        if not self.box_qp:
-            k = np.clip(k_unc, lo, hi)
-            clamped = np.asarray(k != k_unc, dtype=np.bool_)
-            K = -np.asarray(np.linalg.solve(Quu_r, Qux_r), dtype=np.float64)
-            K[clamped] = 0.0
-            return k, K, clamped
-        x0 = None if k_warm is None else k_warm[t]
-        res = box_qp(
-            Quu_r,
-            Qu,
-            lo,
-            hi,
-            x0,
-            max_iter=self.box_qp_max_iter,
-            min_grad=self.box_qp_min_grad,
-            min_rel_improve=self.box_qp_min_rel_improve,
-        )
-        if res.status < 0:
-            # Tassa 2014: a QP without a positive-definite free Hessian fails the backward pass. (Status 0,
-            # "no descent direction", cannot mean that here: Q~_uu already passed its Cholesky test, so it
-            # means the warm start is optimal to round-off and is accepted, unlike Tassa's code.)
-            return None, None, ~res.free
-        K = np.zeros((nu, ndx))
-        free = res.free
-        if free.any():
-            chol_f, info = lapack.dpotrf(Quu_r[np.ix_(free, free)], lower=1, clean=1)
-            if info != 0:
-                return None, None, ~free
-            sol, _ = lapack.dpotrs(chol_f, Qux_r[free], lower=1)
-            K[free] = -sol
-        return res.x, K, ~free
-
-    # ------------------------------------------------------------------ line search
-    def _line_search(
-        self,
-        x0: Array,
-        X: Array,
+        expansion: tuple[Array, Array, CostDerivatives],
+        mu: float,
+        delta: float,
         U: Array,
-        J: float,
-        bp: BackwardPassResult,
-        cost: Cost,
-        first_index: int = 0,
-    ) -> tuple[int | None, Array, Array, Array, int, int]:
-        """Batched line search over Tassa's alphas.
+        k_warm: Array | None,
+    ) -> tuple[BackwardPassResult | None, float, float, int]:
+        """Backward passes from ``mu`` on, increasing ``mu`` after each failure until one succeeds or
+        ``mu > mu_max``.
 
-        The first batch is the ``line_search_batch`` alphas from ``first_index`` on (0, i.e. Tassa's
-        order, unless ``line_search_from_last``); if none of them is accepted, the remaining alphas follow
-        in batches, largest first.
-
-        :param first_index: index into :attr:`alphas` where the first batch starts.
-        :return: ``(index of accepted alpha or None, X_new, U_new, candidate costs, candidates rolled
-            out, invalid candidates)``; the arrays are the accepted candidate's (the nominal if none).
+        :return: ``(pass or None, mu, Delta, failures)``; ``mu`` is the successful pass's, or the first
+            value above ``mu_max``.
         """
-        nx = x0.shape[0]
-        bounds = self.dynamics.control_bounds
-        state_diff = self.dynamics.state_diff
-        all_costs = np.full(self.alphas.size, np.inf)
-        n_rolled = 0
-        n_invalid = 0
-        n_alpha = self.alphas.size
-        first = min(max(int(first_index), 0), n_alpha - 1)
-        head = list(range(first, min(n_alpha, first + self.line_search_batch)))
-        rest = [i for i in range(n_alpha) if i not in head]
-        batches = [head] + [rest[j : j + self.line_search_batch] for j in range(0, len(rest), self.line_search_batch)]
-        for batch in batches:
-            if not batch:
-                continue
-            idx = np.asarray(batch)
-            chunk = self.alphas[idx]
-            # One policy per candidate, so that multithreaded dynamics can run each over the whole horizon.
-            policies = [_CandidatePolicy(X, U, bp.K, bp.k, float(a), state_diff, bounds) for a in chunk]
-            x0s = np.broadcast_to(x0, (chunk.size, nx)).copy()
-            # Diverging candidates are expected (they are rejected), so silence their overflow warnings.
-            with np.errstate(all="ignore"):
-                Xc, Uc = self.dynamics.rollout_feedback(x0s, policies)
-                Xc = np.asarray(Xc, dtype=np.float64)
-                Uc = np.asarray(Uc, dtype=np.float64)
-                valid = np.all(np.isfinite(Xc), axis=(1, 2)) & np.all(np.isfinite(Uc), axis=(1, 2))
-                # Cost only finite candidates: a cost may not cope with NaN states.
-                Jc = np.full(chunk.size, np.inf)
-                if valid.any():
-                    Jc[valid] = np.sum(cost.value(Xc[valid], Uc[valid]), axis=-1)
-            Jc[~np.isfinite(Jc)] = np.inf
-            n_rolled += chunk.size
-            n_invalid += int(np.sum(~np.isfinite(Jc)))
-            all_costs[idx] = Jc
-            for i, alpha in enumerate(chunk):
-                if not np.isfinite(Jc[i]):
-                    continue
-                expected = -float(bp.expected_change(float(alpha)))
-                # Tassa's implementation: without a predicted decrease, accept any actual decrease.
-                z = (J - Jc[i]) / expected if expected > 0.0 else float(np.sign(J - Jc[i]))
-                if z > self.c1:
-                    return int(idx[i]), Xc[i].copy(), Uc[i].copy(), all_costs, n_rolled, n_invalid
-        return None, X, U, all_costs, n_rolled, n_invalid
+        failures = 0
+        while True:
+            bp = self.backward_pass(*expansion, mu, U, k_warm)
+            if bp is not None:
+                return bp, mu, delta, failures
+            failures += 1
+            mu, delta = self._increase_mu(mu, delta)
+            if mu > self.settings.mu_max:
+                return None, mu, delta, failures
 
     # ------------------------------------------------------------------ solve
     def solve(
@@ -779,165 +571,103 @@ class ILQG:
         :raises ValueError: on wrong shapes or if the initial trajectory is not finite.
         """
         t_start = time.perf_counter()
-        dyn = self.dynamics
-        x0_arr = np.array(x0, dtype=np.float64)
-        U = np.array(U_init, dtype=np.float64)
-        if x0_arr.shape != (dyn.nx,):
-            raise ValueError(f"x0 must have shape [nx={dyn.nx}], got {x0_arr.shape}")
-        if U.ndim != 2 or U.shape[1] != dyn.nu or U.shape[0] < 1:
-            raise ValueError(f"U_init must have shape [T >= 1, nu={dyn.nu}], got {U.shape}")
-        if max_iter < 0:
-            raise ValueError(f"max_iter must be >= 0, got {max_iter}")
+        s = self.settings
         cost: Cost = self.cost if extra_cost is None else _TotalCost(self.cost, extra_cost)
-        bounds = dyn.control_bounds
-        if bounds is not None:
-            U = np.clip(U, bounds[0], bounds[1])
-        X = np.asarray(dyn.rollout(x0_arr, U), dtype=np.float64)
-        J = float(np.sum(cost.value(X, U)))
-        if not (np.all(np.isfinite(X)) and math.isfinite(J)):
-            raise ValueError("the initial trajectory (x0, U_init) has non-finite states or cost")
-
+        x0_arr, X, U, J = self._initial_trajectory(x0, U_init, max_iter, cost)
         timing = ILQGTiming()
         costs = [J]
         stats: list[ILQGIteration] = []
-        mu, delta = self.mu_init, 1.0
+        mu, delta = s.mu_init, 1.0
         converged = False
         message = f"reached max_iter={max_iter}"
-        need_expansion = True
-        A = B = None
-        derivs: CostDerivatives | None = None
+        expansion: tuple[Array, Array, CostDerivatives] | None = None  # at (X, U); None when stale
         k_warm: Array | None = None
         bp: BackwardPassResult | None = None
         ls_start = 0
 
         for it in range(max_iter):
-            if need_expansion:
-                t0 = time.perf_counter()
-                A, B, derivs = self.expand(X, U, cost)
-                timing.fd += time.perf_counter() - t0
-                need_expansion = False
-            assert A is not None and B is not None and derivs is not None
-
-            # Backward pass, restarted with larger mu while Q~_uu is not positive definite.
+            if expansion is None:
+                expansion = self._timed_expand(X, U, cost, timing)
             t0 = time.perf_counter()
-            failures = 0
-            bp = None
-            while True:
-                bp = self.backward_pass(A, B, derivs, mu, U, k_warm)
-                if bp is not None:
-                    break
-                failures += 1
-                mu, delta = self._increase_mu(mu, delta)
-                if mu > self.mu_max:
-                    break
+            bp, mu, delta, failures = self._backward_with_restarts(expansion, mu, delta, U, k_warm)
             timing.backward += time.perf_counter() - t0
             if bp is None:
-                message = f"mu exceeded mu_max={self.mu_max:g} in the backward pass"
+                message = f"mu exceeded mu_max={s.mu_max:g} in the backward pass"
                 logger.debug("iLQG: %s", message)
                 break
             k_warm = bp.k
 
             grad_norm = float(np.mean(np.max(np.abs(bp.k) / (np.abs(U) + 1.0), axis=1)))
-            if grad_norm < self.tol_grad and mu < self.grad_check_mu:
+            if grad_norm < s.tol_grad and mu < s.grad_check_mu:
                 mu, delta = self._decrease_mu(mu, delta)
                 converged = True
-                message = f"gradient norm {grad_norm:.3g} below tol_grad={self.tol_grad:g}"
+                message = f"gradient norm {grad_norm:.3g} below tol_grad={s.tol_grad:g}"
                 stats.append(
                     ILQGIteration(it, J, bp.mu, None, 0.0, 0.0, None, grad_norm, failures, 0, 0, int(bp.clamped.sum()))
                 )
                 break
 
             t0 = time.perf_counter()
-            idx, X_new, U_new, Jc, n_rolled, n_invalid = self._line_search(
-                x0_arr, X, U, J, bp, cost, first_index=ls_start
+            ls = line_search(
+                self.dynamics,
+                cost,
+                x0_arr,
+                X,
+                U,
+                J,
+                bp,
+                self.alphas,
+                batch=s.line_search_batch,
+                first_index=ls_start,
+                c1=s.c1,
             )
             timing.line_search += time.perf_counter() - t0
+            record = _iteration_record(it, J, bp, ls, self.alphas, grad_norm, failures)
+            stats.append(record)
 
-            if idx is not None:
-                alpha = float(self.alphas[idx])
-                if self.line_search_from_last:
+            if ls.index is not None:
+                if s.line_search_from_last:
                     # Next line search starts one alpha above this one, so alpha may grow again.
-                    ls_start = max(idx - 1, 0)
-                J_new = float(Jc[idx])
-                expected = -float(bp.expected_change(alpha))
-                ratio = (J - J_new) / expected if expected > 0.0 else float(np.sign(J - J_new))
-                stats.append(
-                    ILQGIteration(
-                        it,
-                        J_new,
-                        bp.mu,
-                        alpha,
-                        expected,
-                        J - J_new,
-                        ratio,
-                        grad_norm,
-                        failures,
-                        n_rolled,
-                        n_invalid,
-                        int(bp.clamped.sum()),
-                    )
-                )
-                rel_decrease = (J - J_new) / max(abs(J), np.finfo(float).tiny)
-                X, U, J = X_new, U_new, J_new
+                    ls_start = max(ls.index - 1, 0)
+                rel_decrease = (J - record.cost) / max(abs(J), np.finfo(float).tiny)
+                X, U, J = ls.X, ls.U, record.cost
                 costs.append(J)
-                need_expansion = True
+                expansion = None
                 mu, delta = self._decrease_mu(mu, delta)
-                logger.debug("iLQG it %d: cost %.6g alpha %.3g mu %.3g", it, J, alpha, mu)
-                if rel_decrease < self.tol_rel_cost:
+                logger.debug("iLQG it %d: cost %.6g alpha %.3g mu %.3g", it, J, record.alpha, mu)
+                if rel_decrease < s.tol_rel_cost:
                     converged = True
-                    message = f"relative cost decrease {rel_decrease:.3g} below tol_rel_cost={self.tol_rel_cost:g}"
+                    message = f"relative cost decrease {rel_decrease:.3g} below tol_rel_cost={s.tol_rel_cost:g}"
                     break
-            else:
-                best = float(np.min(Jc))
-                expected = -float(bp.expected_change(float(self.alphas[min(n_rolled, self.alphas.size) - 1])))
-                stats.append(
-                    ILQGIteration(
-                        it,
-                        J,
-                        bp.mu,
-                        None,
-                        expected,
-                        J - best,
-                        None,
-                        grad_norm,
-                        failures,
-                        n_rolled,
-                        n_invalid,
-                        int(bp.clamped.sum()),
-                    )
+                continue
+            # The full step's predicted decrease is below the convergence tolerance: the quadratic model
+            # says there is nothing left to gain, so climbing the mu ladder to mu_max (up to ~35
+            # fruitless backward passes and line searches) would only waste time. This matters in MPC,
+            # where most windows start converged.
+            ls_start = 0  # every alpha was tried; after a failure, start from the full step again
+            full_step_expected = -float(bp.expected_change(1.0))
+            if full_step_expected < s.tol_rel_cost * max(abs(J), np.finfo(float).tiny):
+                converged = True
+                message = (
+                    f"line search failed with a predicted decrease {full_step_expected:.3g} below tol_rel_cost * |J|"
                 )
-                # The full step's predicted decrease is below the convergence tolerance: the quadratic model
-                # says there is nothing left to gain, so climbing the mu ladder to mu_max (up to ~35
-                # fruitless backward passes and line searches) would only waste time. This matters in MPC,
-                # where most windows start converged.
-                ls_start = 0  # every alpha was tried; after a failure, start from the full step again
-                full_step_expected = -float(bp.expected_change(1.0))
-                if full_step_expected < self.tol_rel_cost * max(abs(J), np.finfo(float).tiny):
-                    converged = True
-                    message = (
-                        f"line search failed with a predicted decrease {full_step_expected:.3g} below "
-                        f"tol_rel_cost * |J|"
-                    )
-                    break
-                mu, delta = self._increase_mu(mu, delta)
-                logger.debug("iLQG it %d: line search failed, mu -> %.3g", it, mu)
-                if mu > self.mu_max:
-                    message = f"mu exceeded mu_max={self.mu_max:g} after a failed line search"
-                    logger.debug("iLQG: %s", message)
-                    break
+                break
+            mu, delta = self._increase_mu(mu, delta)
+            logger.debug("iLQG it %d: line search failed, mu -> %.3g", it, mu)
+            if mu > s.mu_max:
+                message = f"mu exceeded mu_max={s.mu_max:g} after a failed line search"
+                logger.debug("iLQG: %s", message)
+                break
 
         controller = None
         controller_mu = 0.0
         cov_regularized = False
         final_bp: BackwardPassResult | None = bp
         if compute_controller:
-            if need_expansion or A is None or derivs is None:
-                t0 = time.perf_counter()
-                A, B, derivs = self.expand(X, U, cost)
-                timing.fd += time.perf_counter() - t0
-            assert A is not None and B is not None and derivs is not None
+            if expansion is None:
+                expansion = self._timed_expand(X, U, cost, timing)
             t0 = time.perf_counter()
-            controller, controller_mu, cov_regularized, final_bp = self._soft_controller(X, U, A, B, derivs, mu, k_warm)
+            controller, controller_mu, cov_regularized, final_bp = self._soft_controller(X, U, expansion, mu, k_warm)
             timing.backward += time.perf_counter() - t0
         timing.total = time.perf_counter() - t_start
         return ILQGResult(
@@ -953,16 +683,47 @@ class ILQG:
             controller_mu=controller_mu,
             controller_cov_regularized=cov_regularized,
             backward=final_bp,
-            jacobians=(A, B) if controller is not None and A is not None and B is not None else None,
+            jacobians=(expansion[0], expansion[1]) if controller is not None and expansion is not None else None,
         )
+
+    def _initial_trajectory(
+        self, x0: ArrayLike, U_init: ArrayLike, max_iter: int, cost: Cost
+    ) -> tuple[Array, Array, Array, float]:
+        """Check :meth:`solve`'s arguments and roll out the initial controls, clipped to the bounds.
+
+        :return: ``(x0, X, U, J)`` as float arrays and the total cost.
+        :raises ValueError: on wrong shapes, a negative ``max_iter`` or a non-finite initial trajectory.
+        """
+        dyn = self.dynamics
+        x0_arr = np.array(x0, dtype=np.float64)
+        U = np.array(U_init, dtype=np.float64)
+        if x0_arr.shape != (dyn.nx,):
+            raise ValueError(f"x0 must have shape [nx={dyn.nx}], got {x0_arr.shape}")
+        if U.ndim != 2 or U.shape[1] != dyn.nu or U.shape[0] < 1:
+            raise ValueError(f"U_init must have shape [T >= 1, nu={dyn.nu}], got {U.shape}")
+        if max_iter < 0:
+            raise ValueError(f"max_iter must be >= 0, got {max_iter}")
+        bounds = dyn.control_bounds
+        if bounds is not None:
+            U = np.clip(U, bounds[0], bounds[1])
+        X = np.asarray(dyn.rollout(x0_arr, U), dtype=np.float64)
+        J = float(np.sum(cost.value(X, U)))
+        if not (np.all(np.isfinite(X)) and math.isfinite(J)):
+            raise ValueError("the initial trajectory (x0, U_init) has non-finite states or cost")
+        return x0_arr, X, U, J
+
+    def _timed_expand(self, X: Array, U: Array, cost: Cost, timing: ILQGTiming) -> tuple[Array, Array, CostDerivatives]:
+        """:meth:`expand`, its wall time added to ``timing.fd``."""
+        t0 = time.perf_counter()
+        expansion = self.expand(X, U, cost)
+        timing.fd += time.perf_counter() - t0
+        return expansion
 
     def _soft_controller(
         self,
         X: Array,
         U: Array,
-        A: Array,
-        B: Array,
-        derivs: CostDerivatives,
+        expansion: tuple[Array, Array, CostDerivatives],
         mu: float,
         k_warm: Array | None,
     ) -> tuple[LinearGaussianController | None, float, bool, BackwardPassResult | None]:
@@ -974,29 +735,27 @@ class ILQG:
 
         :return: ``(controller or None, mu used, covariance regularized?, backward pass)``.
         """
-        bp = self.backward_pass(A, B, derivs, 0.0, U, k_warm)
-        mu_c, delta = 0.0, 1.0
+        bp = self.backward_pass(*expansion, 0.0, U, k_warm)
+        mu_c = 0.0
         if bp is None:
-            mu_c = max(mu, self.mu_min)
-            while bp is None and mu_c <= self.mu_max:
-                bp = self.backward_pass(A, B, derivs, mu_c, U, k_warm)
-                if bp is None:
-                    mu_c, delta = self._increase_mu(mu_c, delta)
+            mu_c = max(mu, self.settings.mu_min)
+            if mu_c <= self.settings.mu_max:
+                bp, mu_c, _, _ = self._backward_with_restarts(expansion, mu_c, 1.0, U, k_warm)
         if bp is None:
             logger.warning("iLQG: no positive-definite Q_uu at the final trajectory; no controller")
             return None, mu_c, False, None
         regularized = False
-        Quu = _symmetrize(bp.Quu)
+        Quu = symmetrize(bp.Quu)
         try:
             np.linalg.cholesky(Quu)
         except np.linalg.LinAlgError:
-            Quu = _symmetrize(bp.Quu_reg)
+            Quu = symmetrize(bp.Quu_reg)
             regularized = True
             logger.info("iLQG: unregularized Q_uu not positive definite; controller uses mu=%g", mu_c)
         if self.temperature > 0.0:
             # Lower Cholesky factor of temperature * Q_uu^{-1}.
             cov_unit = np.asarray(np.linalg.inv(Quu), dtype=np.float64)
-            chol = math.sqrt(self.temperature) * np.linalg.cholesky(_symmetrize(cov_unit))
+            chol = math.sqrt(self.temperature) * np.linalg.cholesky(symmetrize(cov_unit))
         else:
             chol = np.zeros_like(Quu)
         controller = LinearGaussianController(

@@ -13,14 +13,13 @@ import logging
 import time
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike
 
 from sb3_gps.costs.base import Cost
 from sb3_gps.dynamics.base import Array, Dynamics
-from sb3_gps.trajopt.ilqg import ILQG
+from sb3_gps.trajopt.ilqg import ILQG, ILQGSettings
 
 logger = logging.getLogger(__name__)
 
@@ -127,10 +126,9 @@ class MPC:
         than from a previous plan; ``None`` means 50.
     :param cost_for_window: optional ``(t, H) -> Cost`` giving the cost of the window starting at step
         ``t`` (for time-varying costs); overrides ``cost`` for planning.
-    :param ilqg_kwargs: keyword arguments for :class:`~sb3_gps.trajopt.ilqg.ILQG` (``mu_init``,
-        ``alphas``, ...).
+    :param ilqg_settings: the constants of every window's iLQG solve; ``None`` means ``ILQGSettings()``.
+        (No ``temperature``: MPC builds no soft controller.)
     :raises ValueError: on a non-positive horizon or iteration count.
-    :raises TypeError: on an unknown iLQG keyword.
     """
 
     def __init__(
@@ -142,7 +140,7 @@ class MPC:
         iterations_per_step: int = 2,
         initial_iterations: int | None = None,
         cost_for_window: WindowCost | None = None,
-        **ilqg_kwargs: Any,
+        ilqg_settings: ILQGSettings | None = None,
     ) -> None:
         if horizon < 1:
             raise ValueError(f"horizon must be >= 1, got {horizon}")
@@ -156,9 +154,8 @@ class MPC:
         if self.initial_iterations < 1:
             raise ValueError(f"initial_iterations must be >= 1, got {initial_iterations}")
         self.cost_for_window = cost_for_window
-        self._ilqg_kwargs = dict(ilqg_kwargs)
-        # Built once (validates the keywords now rather than at the first step).
-        self._optimizer = ILQG(dynamics, cost, **self._ilqg_kwargs)
+        self.ilqg_settings = ILQGSettings() if ilqg_settings is None else ilqg_settings
+        self._optimizer = ILQG(dynamics, cost, self.ilqg_settings)
 
     def optimizer_for(self, t: int) -> ILQG:
         """The iLQG instance that plans the window starting at step ``t``.
@@ -168,7 +165,7 @@ class MPC:
         """
         if self.cost_for_window is None:
             return self._optimizer
-        return ILQG(self.dynamics, self.cost_for_window(t, self.horizon), **self._ilqg_kwargs)
+        return ILQG(self.dynamics, self.cost_for_window(t, self.horizon), self.ilqg_settings)
 
     def policy(self, steps: int, U_init: ArrayLike | None = None) -> MPCPolicy:
         """A fresh receding-horizon policy for ``steps`` steps.

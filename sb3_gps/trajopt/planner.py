@@ -11,7 +11,7 @@ from __future__ import annotations
 
 import logging
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -19,7 +19,7 @@ from numpy.typing import ArrayLike
 from sb3_gps.costs.base import Cost
 from sb3_gps.dynamics.base import Array, Dynamics
 from sb3_gps.trajopt.controller import LinearGaussianController
-from sb3_gps.trajopt.ilqg import ILQG, ILQGResult
+from sb3_gps.trajopt.ilqg import ILQG, ILQGResult, ILQGSettings
 from sb3_gps.trajopt.mpc import MPC, MPCResult
 
 logger = logging.getLogger(__name__)
@@ -52,6 +52,10 @@ class PlannedTrajectory:
 class TrajectoryPlanner:
     """MPC followed by full-horizon soft iLQG.
 
+    The planner builds both of its solvers from its arguments: :attr:`mpc` and :attr:`refiner` (the
+    full-horizon soft iLQG) share ``ilqg_settings``, except for the two constants each stage sets itself,
+    the MPC windows' ``tol_rel_cost`` (``mpc_tolerance``) and the refinement's ``mu_init``.
+
     :param dynamics: the system.
     :param cost: the trajectory cost (time-invariant, as MPC evaluates it on sliding windows).
     :param mpc_horizon: MPC planning window in steps. 80 steps is 0.64 s on Hopper/Walker2d, more than
@@ -65,8 +69,9 @@ class TrajectoryPlanner:
     :param mpc_initial_iterations: iLQG iterations for the first MPC window.
     :param refine_iterations: full-horizon soft iLQG iterations after MPC.
     :param temperature: cost scale of the soft controller, ``cov = temperature * Q_uu^{-1}``.
-    :param mu_init: initial iLQG regularization for the refinement. A large value keeps the first
-        full-horizon steps close to the MPC run.
+    :param mu_init: initial iLQG regularization for the refinement; ``None`` keeps ``ilqg_settings``'
+        (1 by default). A large value keeps the first full-horizon steps close to the MPC run.
+    :param ilqg_settings: the iLQG constants of both stages (see above); ``None`` means ``ILQGSettings()``.
     """
 
     def __init__(
@@ -80,24 +85,40 @@ class TrajectoryPlanner:
         mpc_initial_iterations: int = 20,
         refine_iterations: int = 10,
         temperature: float = 1.0,
-        mu_init: float = 1.0,
+        mu_init: float | None = None,
+        ilqg_settings: ILQGSettings | None = None,
     ) -> None:
         self.dynamics = dynamics
         self.cost = cost
+        settings = ILQGSettings() if ilqg_settings is None else ilqg_settings
         self.mpc = MPC(
             dynamics,
             cost,
             horizon=mpc_horizon,
             iterations_per_step=mpc_iterations,
             initial_iterations=mpc_initial_iterations,
-            tol_rel_cost=mpc_tolerance,
+            ilqg_settings=replace(settings, tol_rel_cost=mpc_tolerance),
         )
-        self.refiner = ILQG(dynamics, cost, temperature=temperature, mu_init=mu_init)
+        self._refiner = ILQG(dynamics, cost, settings, temperature=temperature, mu_init=mu_init)
         self.refine_iterations = int(refine_iterations)
         self.initial_guess: Array | None = None
 
+    @property
+    def refiner(self) -> ILQG:
+        """The full-horizon soft iLQG stage, built from the constructor's settings (read-only: a caller that
+        needs other constants passes ``temperature``, ``mu_init`` or ``ilqg_settings`` instead)."""
+        return self._refiner
+
     @classmethod
-    def for_env(cls, env_id: str, dynamics: Dynamics, cost: Cost | None = None) -> TrajectoryPlanner:
+    def for_env(
+        cls,
+        env_id: str,
+        dynamics: Dynamics,
+        cost: Cost | None = None,
+        *,
+        temperature: float = 1.0,
+        ilqg_settings: ILQGSettings | None = None,
+    ) -> TrajectoryPlanner:
         """A planner with the settings measured to work on a stock env (see ``benchmarks/plan_locomotion.py``).
 
         * Hopper-v5, Walker2d-v5: the defaults.
@@ -108,12 +129,14 @@ class TrajectoryPlanner:
         :param env_id: the env id, e.g. ``"Hopper-v5"``.
         :param dynamics: the env's dynamics.
         :param cost: the cost; ``LocomotionCost.for_env(env_id)`` if omitted.
+        :param temperature: cost scale of the soft controller (see :class:`TrajectoryPlanner`).
+        :param ilqg_settings: the iLQG constants of both stages (see :class:`TrajectoryPlanner`).
         """
         from sb3_gps.costs.locomotion import LocomotionCost
 
         cost = LocomotionCost.for_env(env_id) if cost is None else cost
         if env_id.startswith("Swimmer"):
-            planner = cls(dynamics, cost, refine_iterations=100)
+            planner = cls(dynamics, cost, refine_iterations=100, temperature=temperature, ilqg_settings=ilqg_settings)
             H = planner.mpc.horizon
             t = np.arange(H)[:, None] * float(getattr(dynamics, "dt", 0.04))
             phase = np.arange(dynamics.nu)[None] * (np.pi / 2)
@@ -121,7 +144,7 @@ class TrajectoryPlanner:
             # about 0.15 m/s (our sweep over frequency and phase); it is only a start for the optimizer.
             planner.initial_guess = np.sin(2 * np.pi * 0.6 * t - phase)
             return planner
-        return cls(dynamics, cost)
+        return cls(dynamics, cost, temperature=temperature, ilqg_settings=ilqg_settings)
 
     def default_initial_guess(self) -> Array | None:
         """The initial guess for the first MPC window that :meth:`for_env` chose, or ``None`` (zeros)."""
@@ -138,7 +161,7 @@ class TrajectoryPlanner:
         t0 = time.perf_counter()
         mpc = self.mpc.run(x0, T, U_init)
         t1 = time.perf_counter()
-        refined = self.refiner.solve(x0, mpc.U, max_iter=self.refine_iterations)
+        refined = self._refiner.solve(x0, mpc.U, max_iter=self.refine_iterations)
         t2 = time.perf_counter()
         if refined.controller is None:
             raise RuntimeError(

@@ -46,6 +46,38 @@ class ArrayStore(nn.Module):
             raise KeyError(f"nothing stored under {name!r}")
         return buf.detach().cpu().numpy().copy()
 
+    def put_group(self, prefix: str, arrays: Mapping[str, Any]) -> None:
+        """Store several arrays under ``prefix + name`` each (e.g. a controller's :meth:`to_arrays`).
+
+        :param prefix: the group's prefix; end it with ``_`` so that no other group's names start with it.
+        :param arrays: name -> array-like.
+        """
+        for name, value in arrays.items():
+            self.put(prefix + name, value)
+
+    def get_group(self, prefix: str) -> dict[str, Array]:
+        """The arrays stored with :meth:`put_group` under ``prefix``, keyed by their names without it.
+
+        :param prefix: the group's prefix.
+        :return: name -> array (empty if nothing starts with ``prefix``).
+        """
+        return {name[len(prefix) :]: self.get(name) for name in list(self._buffers) if name.startswith(prefix)}
+
+    def rename(self, old: str, new: str) -> None:
+        """Move the array stored under ``old`` to ``new`` (replacing anything there).
+
+        :param old: its current name.
+        :param new: its new name.
+        :raises KeyError: if nothing is stored under ``old``.
+        """
+        tensor = self._buffers.get(old)
+        if tensor is None:
+            raise KeyError(f"nothing stored under {old!r}")
+        del self._buffers[old]
+        if new in self._buffers:
+            del self._buffers[new]
+        self.register_buffer(new, tensor)
+
     def __contains__(self, name: object) -> bool:
         return isinstance(name, str) and self._buffers.get(name) is not None
 
