@@ -21,10 +21,15 @@ def test_pure_backward_pass_equals_riccati() -> None:
     bp = backward_pass(A, B, d.lx, d.lu, d.lxx, d.luu, d.lux, mu=0.0)
     assert bp is not None
     ref = riccati(dyn, cost, T)
-    np.testing.assert_allclose(bp.K, ref["Kabs"], rtol=1e-8, atol=1e-8)
-    k_expected = np.einsum("tij,tj->ti", ref["Kabs"], X0[:T]) + ref["kabs"] - U0
-    np.testing.assert_allclose(bp.k, k_expected, rtol=1e-8, atol=1e-8)
-    np.testing.assert_allclose(bp.Vxx, ref["P"], rtol=1e-8, atol=1e-8)
+    # In deviations around the nominal, u = U0 + k + K (x - X0) is Riccati's u = Kabs x + kabs.
+    expected = {
+        "K": ref["Kabs"],
+        "k": np.einsum("tij,tj->ti", ref["Kabs"], X0[:T]) + ref["kabs"] - U0,
+        "Vxx": ref["P"],
+        "Quu": ref["Quu"],
+    }
+    for name, value in expected.items():
+        np.testing.assert_allclose(getattr(bp, name), value, rtol=1e-8, atol=1e-8, err_msg=name)
 
 
 def test_fixed_nominal_gains_equal_riccati_when_no_bound_is_active() -> None:

@@ -3,10 +3,10 @@
 Each iteration, for every condition ``i``:
 
 1. **Mean pass** (Algorithm 4 lines 1-10): iLQG on ``cost / temperature`` plus the policy penalty
-   ``lambda_t / 2 |u_t - m_t(x_t)|^2_{A_t^{-1}}`` (:class:`~sb3_gps.trajopt.constrained.PolicyKLPenalty`),
+   ``lambda_t / 2 |u_t - m_t(x_t)|^2_{A_t^{-1}}`` (:class:`~sb3_gps.trajopt.policy_kl.PolicyKLPenalty`),
    which reproduces eqs. 5.9-5.11, from the current mean, with line search.
 2. **Covariance pass** (lines 11-21): re-linearize at the new mean and update ``K_t`` (eq. 5.13) and ``A_t``
-   (the CARE of eq. 5.14) with :func:`~sb3_gps.trajopt.constrained.covariance_pass`.
+   (the CARE of eq. 5.14) with :func:`~sb3_gps.trajopt.covariance_pass.covariance_pass`.
 
 The policy terms ``m_t``, ``M_t`` are averaged over ``policy_samples`` states drawn from ``q_i(x_t)`` (the
 approximation the thesis used, §5.4.1, instead of Appendix C's exact gradients). Then:

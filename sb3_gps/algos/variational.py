@@ -5,7 +5,7 @@ trajectory distribution ``q_i`` per condition:
 
 * **E-step** (§5.3.2, Algorithm 2 line 6): soft DDP on ``alpha_k l(x, u) - log pi_theta(u | x)``. For the
   Gaussian policy ``-log pi = 1/2 |u - mu_pi(x)|^2_{Sigma_pi^{-1}} + const``, which is
-  :class:`~sb3_gps.trajopt.constrained.PolicyKLPenalty` with unit weight and precision ``Sigma_pi^{-1}``,
+  :class:`~sb3_gps.trajopt.policy_kl.PolicyKLPenalty` with unit weight and precision ``Sigma_pi^{-1}``,
   with the policy's mean and Jacobian averaged over states drawn from the current marginals ``q_i(x_t)``
   (the averaging §5.3.2 recommends against a jagged ``log pi``). iLQG with that extra cost runs a few
   iterations from the current mean; its soft-optimal controller ``N(U + K dx, Q_uu^{-1})`` is the new
