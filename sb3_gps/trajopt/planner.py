@@ -17,6 +17,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from sb3_gps.costs.base import Cost
+from sb3_gps.costs.locomotion import LocomotionCost
 from sb3_gps.dynamics.base import Array, Dynamics
 from sb3_gps.trajopt.controller import LinearGaussianController
 from sb3_gps.trajopt.ilqg import ILQG, ILQGResult, ILQGSettings
@@ -132,8 +133,6 @@ class TrajectoryPlanner:
         :param temperature: cost scale of the soft controller (see :class:`TrajectoryPlanner`).
         :param ilqg_settings: the iLQG constants of both stages (see :class:`TrajectoryPlanner`).
         """
-        from sb3_gps.costs.locomotion import LocomotionCost
-
         cost = LocomotionCost.for_env(env_id) if cost is None else cost
         if env_id.startswith("Swimmer"):
             planner = cls(dynamics, cost, refine_iterations=100, temperature=temperature, ilqg_settings=ilqg_settings)
