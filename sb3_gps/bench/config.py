@@ -1,0 +1,220 @@
+"""Typed configuration of the benchmark: budgets, evaluation, per-algorithm settings and one run.
+
+Every setting is a field of a frozen dataclass with its default visible here; there are no untyped dict
+configs. Everything a run needs travels in one :class:`RunSpec`, which pickles, so the same run function
+works in-process, in a ``spawn`` worker process and as a Ray task.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+
+
+@dataclass(frozen=True)
+class Budget:
+    """When a run stops: the first of its limits reached.
+
+    ``sim_steps`` counts *all* simulated env transitions: for the GPS classes ``model.dynamics.simulated_steps``
+    (sample rollouts, finite-difference perturbations, line-search candidates, MPC planning), for the SB3
+    baselines their env steps (``num_timesteps``), which are all they simulate. This is the "equal simulated-step
+    budget" of issue 13. The periodic evaluation episodes are not counted in any budget.
+
+    :param wall_minutes: wall-clock limit of training (initial trajectory planning included), or ``None``.
+    :param sim_steps: simulated-step limit, or ``None``.
+    :param max_iterations: iteration limit (GPS iterations, or SB3 rollout/update phases), or ``None``; suites
+        use it to keep the smoke test short.
+    :raises ValueError: if no limit is set or a limit is not positive.
+    """
+
+    wall_minutes: float | None = 45.0
+    sim_steps: int | None = None
+    max_iterations: int | None = None
+
+    def __post_init__(self) -> None:
+        if self.wall_minutes is None and self.sim_steps is None and self.max_iterations is None:
+            raise ValueError("a budget needs at least one of wall_minutes, sim_steps, max_iterations")
+        for name in ("wall_minutes", "sim_steps", "max_iterations"):
+            v = getattr(self, name)
+            if v is not None and not v > 0:
+                raise ValueError(f"{name} must be positive, got {v}")
+
+    @property
+    def wall_seconds(self) -> float | None:
+        """The wall-clock limit in seconds, or ``None``."""
+        return None if self.wall_minutes is None else 60.0 * self.wall_minutes
+
+
+@dataclass(frozen=True)
+class EvalSettings:
+    """The one evaluation every method gets (:mod:`sb3_gps.bench.evaluation`).
+
+    :param seeds: held-out reset seeds of the final evaluation (default 1000..1019; the GPS training
+        conditions use seeds 0..n_conditions-1).
+    :param max_steps: episode length of the stock return (gymnasium's limit, 1000).
+    :param cost_horizon: steps over which the GPS cost is summed (the thesis' T = 500).
+    :param periodic_episodes: episodes of each periodic evaluation during training (the first of ``seeds``).
+    :param periodic_every_steps: run a periodic evaluation when the run's env steps have grown by this much
+        since the last one (GPS: at most once per iteration, as its callbacks fire after each iteration).
+    """
+
+    seeds: tuple[int, ...] = tuple(range(1000, 1020))
+    max_steps: int = 1000
+    cost_horizon: int = 500
+    periodic_episodes: int = 3
+    periodic_every_steps: int = 20_000
+
+    def __post_init__(self) -> None:
+        if not self.seeds:
+            raise ValueError("EvalSettings.seeds is empty")
+        if self.cost_horizon > self.max_steps or self.cost_horizon < 1:
+            raise ValueError(f"cost_horizon must be in [1, max_steps], got {self.cost_horizon}")
+        if self.periodic_episodes < 0 or self.periodic_every_steps < 1:
+            raise ValueError("periodic_episodes must be >= 0 and periodic_every_steps >= 1")
+
+
+@dataclass(frozen=True)
+class GPSSettings:
+    """Constructor settings shared by the GPS classes in a suite.
+
+    :param n_conditions: training initial states (reset seeds ``0 .. n_conditions-1``).
+    :param horizon: trajectory length ``T``.
+    :param n_training_states: ConstrainedGPS/VariationalGPS: training states per step and condition.
+    :param n_samples: ISGPS: guiding samples per condition.
+    :param hidden: hidden layer sizes of the policy.
+    :param policy_fit_iterations: L-BFGS iterations per policy fit.
+    :param initial_action_std: sets the temperature (see :class:`~sb3_gps.algos.base.GuidedPolicySearch`).
+    """
+
+    n_conditions: int = 4
+    horizon: int = 500
+    n_training_states: int = 5
+    n_samples: int = 5
+    hidden: tuple[int, ...] = (50,)
+    policy_fit_iterations: int = 100
+    initial_action_std: float = 0.1
+
+
+@dataclass(frozen=True)
+class PPOHyperparams:
+    """``stable_baselines3.PPO`` settings (rl-zoo3 names; see :mod:`sb3_gps.bench.zoo` for the sources).
+
+    :param n_envs: parallel envs (``DummyVecEnv``).
+    :param normalize: wrap the envs in ``VecNormalize`` (observations and rewards), as rl-zoo3's ``normalize: true``.
+    :param n_timesteps: rl-zoo3's training length; the learning schedule's horizon when the budget is wall-clock.
+    :param n_steps: rollout length per env.
+    :param batch_size: minibatch size.
+    :param gamma: discount.
+    :param learning_rate: Adam step size (constant).
+    :param ent_coef: entropy bonus.
+    :param clip_range: PPO clip.
+    :param n_epochs: epochs per update.
+    :param gae_lambda: GAE lambda.
+    :param max_grad_norm: gradient clip.
+    :param vf_coef: value loss weight.
+    :param log_std_init: initial log std of the policy, or ``None`` for SB3's default.
+    :param ortho_init: orthogonal initialisation.
+    :param relu: ReLU activations instead of SB3's tanh.
+    :param net_arch: hidden sizes of both the policy and the value network, or ``None`` for SB3's default.
+    """
+
+    n_envs: int = 1
+    normalize: bool = True
+    n_timesteps: int = 1_000_000
+    n_steps: int = 2048
+    batch_size: int = 64
+    gamma: float = 0.99
+    learning_rate: float = 3e-4
+    ent_coef: float = 0.0
+    clip_range: float = 0.2
+    n_epochs: int = 10
+    gae_lambda: float = 0.95
+    max_grad_norm: float = 0.5
+    vf_coef: float = 0.5
+    log_std_init: float | None = None
+    ortho_init: bool = True
+    relu: bool = False
+    net_arch: tuple[int, ...] | None = None
+
+
+@dataclass(frozen=True)
+class A2CHyperparams:
+    """``stable_baselines3.A2C`` settings (rl-zoo3 names).
+
+    :param n_envs: parallel envs.
+    :param normalize: ``VecNormalize`` as rl-zoo3's ``normalize: true``.
+    :param n_timesteps: rl-zoo3's training length.
+    :param n_steps: rollout length per env.
+    :param gamma: discount.
+    :param learning_rate: RMSprop step size.
+    """
+
+    n_envs: int = 1
+    normalize: bool = True
+    n_timesteps: int = 1_000_000
+    n_steps: int = 5
+    gamma: float = 0.99
+    learning_rate: float = 7e-4
+
+
+@dataclass(frozen=True)
+class SACHyperparams:
+    """``stable_baselines3.SAC`` settings (rl-zoo3 names).
+
+    :param n_timesteps: rl-zoo3's training length.
+    :param learning_starts: random steps before learning.
+    :param gamma: discount.
+    :param learning_rate: Adam step size.
+    :param buffer_size: replay buffer size.
+    :param batch_size: minibatch size.
+    """
+
+    n_timesteps: int = 1_000_000
+    learning_starts: int = 10_000
+    gamma: float = 0.99
+    learning_rate: float = 3e-4
+    buffer_size: int = 1_000_000
+    batch_size: int = 256
+
+
+@dataclass(frozen=True)
+class RunSpec:
+    """Everything one run needs; its directory is ``out / suite / env / algo / f"seed{seed}"``.
+
+    :param suite: suite name.
+    :param env_id: Gymnasium env id.
+    :param algo: registered algorithm name (:data:`sb3_gps.bench.registry.ALGORITHMS`).
+    :param seed: the run's seed.
+    :param budget: when training stops.
+    :param evaluation: the evaluation settings.
+    :param gps: GPS constructor settings (ignored by the SB3 baselines).
+    :param train_on_gps_cost: train SB3 baselines on ``-(GPS cost)`` instead of the stock reward.
+    :param out: the benchmark's root directory.
+    :param progress: show a progress bar over the run's budget (in-process runs).
+    """
+
+    suite: str
+    env_id: str
+    algo: str
+    seed: int
+    budget: Budget
+    evaluation: EvalSettings = field(default_factory=EvalSettings)
+    gps: GPSSettings = field(default_factory=GPSSettings)
+    train_on_gps_cost: bool = False
+    out: Path = Path("runs/bench")
+    progress: bool = False
+
+    @property
+    def key(self) -> str:
+        """``suite/env/algo/seedN``: the run's identity and relative directory."""
+        return f"{self.suite}/{self.env_id}/{self.algo}/seed{self.seed}"
+
+    @property
+    def run_dir(self) -> Path:
+        """The run's deterministic directory."""
+        return Path(self.out) / self.key
+
+    @property
+    def result_path(self) -> Path:
+        """The result JSON, written atomically when the run has finished."""
+        return self.run_dir / "result.json"

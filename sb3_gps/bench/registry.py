@@ -1,0 +1,232 @@
+"""Typed registries of the benchmark's algorithms and suites.
+
+An algorithm is one :class:`AlgoSpec` (a name, a family and a builder that makes the model for a run); a
+suite is one :class:`Suite`. Later baselines (PolicyGradient, DAgger, CostWeighted, TBDP) and the
+``fig5.4``/``fig5.5`` suites are one :func:`register_algorithm` / :func:`register_suite` call each.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, Literal
+
+from stable_baselines3 import A2C, PPO, SAC
+from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.env_util import make_vec_env
+from stable_baselines3.common.vec_env import VecEnv, VecNormalize
+
+from sb3_gps.algos import ISGPS, ConstrainedGPS, VariationalGPS
+from sb3_gps.bench.config import A2CHyperparams, Budget, EvalSettings, GPSSettings, PPOHyperparams, RunSpec, SACHyperparams
+from sb3_gps.bench.wrappers import GPSCostReward
+from sb3_gps.bench.zoo import A2C_ZOO, PPO_ZOO, SAC_ZOO
+
+Builder = Callable[[RunSpec, str | None], BaseAlgorithm]
+"""``(run, tensorboard_log) -> model``: makes a run's model, not yet trained."""
+
+
+@dataclass(frozen=True)
+class AlgoSpec:
+    """A registered algorithm.
+
+    :param name: the CLI name.
+    :param family: ``"gps"`` (counts its own simulated steps) or ``"sb3"`` (model-free: sim steps = env steps).
+    :param description: one line for ``list``.
+    :param build: makes the model of a run.
+    """
+
+    name: str
+    family: Literal["gps", "sb3"]
+    description: str
+    build: Builder
+
+
+@dataclass(frozen=True)
+class Suite:
+    """A registered benchmark suite: the runs are ``envs x algos x seeds``.
+
+    :param name: the CLI name.
+    :param description: one line for ``list``.
+    :param envs: env ids.
+    :param algos: registered algorithm names.
+    :param seeds: default number of seeds (``0 .. seeds-1``).
+    :param budget: default budget of each run.
+    :param evaluation: the evaluation settings.
+    :param gps: GPS constructor settings.
+    """
+
+    name: str
+    description: str
+    envs: tuple[str, ...]
+    algos: tuple[str, ...]
+    seeds: int = 1
+    budget: Budget = field(default_factory=Budget)
+    evaluation: EvalSettings = field(default_factory=EvalSettings)
+    gps: GPSSettings = field(default_factory=GPSSettings)
+
+
+ALGORITHMS: dict[str, AlgoSpec] = {}
+"""Registered algorithms by name."""
+
+SUITES: dict[str, Suite] = {}
+"""Registered suites by name."""
+
+
+def register_algorithm(spec: AlgoSpec) -> AlgoSpec:
+    """Add an algorithm (replacing one of the same name).
+
+    :param spec: the algorithm.
+    :return: ``spec``.
+    """
+    ALGORITHMS[spec.name] = spec
+    return spec
+
+
+def register_suite(suite: Suite) -> Suite:
+    """Add a suite (replacing one of the same name) after checking its algorithms exist.
+
+    :param suite: the suite.
+    :return: ``suite``.
+    :raises KeyError: for an unregistered algorithm.
+    """
+    missing = [a for a in suite.algos if a not in ALGORITHMS]
+    if missing:
+        raise KeyError(f"suite {suite.name!r} names unregistered algorithms {missing}")
+    SUITES[suite.name] = suite
+    return suite
+
+
+# ---------------------------------------------------------------------- GPS builders
+def _gps_builder(cls: type[ConstrainedGPS] | type[VariationalGPS] | type[ISGPS]) -> Builder:
+    def build(run: RunSpec, tensorboard_log: str | None) -> BaseAlgorithm:
+        g = run.gps
+        common: dict[str, Any] = {
+            "n_conditions": g.n_conditions,
+            "horizon": g.horizon,
+            "seed": run.seed,
+            "initial_action_std": g.initial_action_std,
+            "policy_fit_iterations": g.policy_fit_iterations,
+            "policy_kwargs": {"net_arch": list(g.hidden)},
+            "tensorboard_log": tensorboard_log,
+            "n_threads": 1,
+        }
+        if cls is ISGPS:
+            return ISGPS("MlpPolicy", run.env_id, n_samples=g.n_samples, **common)
+        return cls("MlpPolicy", run.env_id, n_training_states=g.n_training_states, **common)
+
+    return build
+
+
+# ---------------------------------------------------------------------- SB3 builders
+def _vec_env(run: RunSpec, n_envs: int, normalize: bool, gamma: float) -> VecEnv:
+    wrapper = GPSCostReward if run.train_on_gps_cost else None
+    venv = make_vec_env(run.env_id, n_envs=n_envs, seed=run.seed, wrapper_class=wrapper)
+    return VecNormalize(venv, gamma=gamma) if normalize else venv
+
+
+def _build_ppo(run: RunSpec, tensorboard_log: str | None) -> BaseAlgorithm:
+    import torch as th
+
+    h = PPO_ZOO.get(run.env_id, PPOHyperparams())
+    policy_kwargs: dict[str, Any] = {"ortho_init": h.ortho_init}
+    if h.log_std_init is not None:
+        policy_kwargs["log_std_init"] = h.log_std_init
+    if h.relu:
+        policy_kwargs["activation_fn"] = th.nn.ReLU
+    if h.net_arch is not None:
+        policy_kwargs["net_arch"] = {"pi": list(h.net_arch), "vf": list(h.net_arch)}
+    return PPO(
+        "MlpPolicy",
+        _vec_env(run, h.n_envs, h.normalize, h.gamma),
+        n_steps=h.n_steps,
+        batch_size=h.batch_size,
+        gamma=h.gamma,
+        learning_rate=h.learning_rate,
+        ent_coef=h.ent_coef,
+        clip_range=h.clip_range,
+        n_epochs=h.n_epochs,
+        gae_lambda=h.gae_lambda,
+        max_grad_norm=h.max_grad_norm,
+        vf_coef=h.vf_coef,
+        policy_kwargs=policy_kwargs,
+        tensorboard_log=tensorboard_log,
+        seed=run.seed,
+        device="cpu",
+    )
+
+
+def _build_a2c(run: RunSpec, tensorboard_log: str | None) -> BaseAlgorithm:
+    h = A2C_ZOO.get(run.env_id, A2CHyperparams())
+    return A2C(
+        "MlpPolicy",
+        _vec_env(run, h.n_envs, h.normalize, h.gamma),
+        n_steps=h.n_steps,
+        gamma=h.gamma,
+        learning_rate=h.learning_rate,
+        tensorboard_log=tensorboard_log,
+        seed=run.seed,
+        device="cpu",
+    )
+
+
+def _build_sac(run: RunSpec, tensorboard_log: str | None) -> BaseAlgorithm:
+    h = SAC_ZOO.get(run.env_id, SACHyperparams())
+    return SAC(
+        "MlpPolicy",
+        _vec_env(run, 1, False, h.gamma),
+        learning_starts=h.learning_starts,
+        gamma=h.gamma,
+        learning_rate=h.learning_rate,
+        buffer_size=h.buffer_size,
+        batch_size=h.batch_size,
+        tensorboard_log=tensorboard_log,
+        seed=run.seed,
+        device="cpu",
+    )
+
+
+register_algorithm(AlgoSpec("cgps", "gps", "ConstrainedGPS (thesis §5.4)", _gps_builder(ConstrainedGPS)))
+register_algorithm(AlgoSpec("vgps", "gps", "VariationalGPS (thesis §5.3)", _gps_builder(VariationalGPS)))
+register_algorithm(AlgoSpec("isgps", "gps", "ISGPS, importance-sampled GPS (thesis §5.2)", _gps_builder(ISGPS)))
+register_algorithm(AlgoSpec("ppo", "sb3", "SB3 PPO, rl-zoo3 hyperparameters", _build_ppo))
+register_algorithm(AlgoSpec("a2c", "sb3", "SB3 A2C, rl-zoo3 hyperparameters", _build_a2c))
+register_algorithm(AlgoSpec("sac", "sb3", "SB3 SAC, rl-zoo3 hyperparameters", _build_sac))
+
+GPS_ALGOS = ("cgps", "vgps", "isgps")
+STOCK_ENVS = ("Swimmer-v5", "Hopper-v5", "Walker2d-v5")
+
+register_suite(
+    Suite(
+        name="smoke",
+        description="every GPS algorithm and PPO for a few iterations on Swimmer-v5 (<= 10 min on 2 cores)",
+        envs=("Swimmer-v5",),
+        algos=(*GPS_ALGOS, "ppo"),
+        seeds=1,
+        budget=Budget(wall_minutes=2.5, max_iterations=3),
+        evaluation=EvalSettings(seeds=tuple(range(1000, 1005)), periodic_episodes=2, periodic_every_steps=1000),
+        gps=GPSSettings(n_conditions=1, horizon=100, n_training_states=3, n_samples=3, policy_fit_iterations=50),
+    )
+)
+register_suite(
+    Suite(
+        name="vs-ppo",
+        description="GPS vs SB3 PPO, SAC, A2C (rl-zoo3) on stock envs, equal wall-clock budget (45 min a run)",
+        envs=STOCK_ENVS,
+        algos=(*GPS_ALGOS, "ppo", "sac", "a2c"),
+        seeds=1,
+        budget=Budget(wall_minutes=45.0),
+    )
+)
+VS_PPO_SIM_STEPS = 20_000_000
+"""Simulated-step budget of ``vs-ppo-sim``: of the order of what a 45-minute GPS run simulates on these envs
+(finite differences dominate), so the model-free methods get as many env steps as GPS simulates."""
+register_suite(
+    Suite(
+        name="vs-ppo-sim",
+        description=f"as vs-ppo at an equal simulated-step budget ({VS_PPO_SIM_STEPS:.0e} simulated steps a run)",
+        envs=STOCK_ENVS,
+        algos=(*GPS_ALGOS, "ppo", "sac", "a2c"),
+        seeds=1,
+        budget=Budget(wall_minutes=None, sim_steps=VS_PPO_SIM_STEPS),
+    )
+)
