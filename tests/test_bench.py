@@ -1,0 +1,270 @@
+"""The benchmark CLI (issue 13): entry points, the one evaluation, budgets, resumable atomic runs,
+TensorBoard tags read back with TensorBoard's own reader, the report, the process pool and Ray."""
+
+from __future__ import annotations
+
+import configparser
+import json
+import os
+import subprocess
+import sys
+from dataclasses import replace
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+from sb3_gps.bench.cli import main
+from sb3_gps.bench.config import Budget, EvalSettings, GPSSettings
+from sb3_gps.bench.evaluation import evaluate_predictor
+from sb3_gps.bench.registry import ALGORITHMS, SUITES, Suite, register_suite
+from sb3_gps.bench.report import Stat, summarize, write_report
+from sb3_gps.bench.runner import execute_run, load_result, plan_runs, run_local, write_json_atomic
+from sb3_gps.bench.wrappers import GPSCostReward
+from sb3_gps.costs.locomotion import LocomotionCost
+from sb3_gps.evaluation import replay_in_env
+
+ROOT = Path(__file__).resolve().parents[1]
+FAST_EVAL = EvalSettings(seeds=(1000, 1001), max_steps=200, cost_horizon=100, periodic_episodes=1, periodic_every_steps=1000)
+
+
+def _tiny_suite(name: str, algos: tuple[str, ...], budget: Budget, gps: GPSSettings | None = None) -> Suite:
+    return register_suite(
+        Suite(name=name, description="test", envs=("Swimmer-v5",), algos=algos, seeds=1, budget=budget,
+              evaluation=FAST_EVAL, gps=gps or GPSSettings())
+    )
+
+
+def _scalars(run_dir: Path, axis: str) -> dict[str, list[tuple[int, float]]]:
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    acc = EventAccumulator(str(run_dir / "tb" / axis))
+    acc.Reload()
+    return {t: [(e.step, e.value) for e in acc.Scalars(t)] for t in acc.Tags()["scalars"]}
+
+
+# ---------------------------------------------------------------------- entry points
+def test_setup_cfg_declares_console_script_and_ray_extra():
+    cfg = configparser.ConfigParser()
+    cfg.read(ROOT / "setup.cfg")
+    scripts = [s.strip() for s in cfg["options.entry_points"]["console_scripts"].strip().splitlines()]
+    assert "sb3-gps-bench = sb3_gps.bench.cli:main" in scripts
+    assert "ray" in cfg["options.extras_require"]["ray"]
+    module, func = scripts[0].split("=")[1].strip().split(":")
+    mod = __import__(module, fromlist=[func])
+    assert getattr(mod, func) is main
+
+
+def test_list_names_suites_algorithms_and_envs(capsys):
+    assert main(["list"]) == 0
+    out = capsys.readouterr().out
+    for name in (*SUITES, *ALGORITHMS, "Hopper-v5", "Walker2d-v5"):
+        assert name in out
+
+
+def test_python_m_bench_runs_the_cli():
+    env = {**os.environ, "PYTHONPATH": str(ROOT)}
+    p = subprocess.run([sys.executable, "-m", "sb3_gps.bench", "list"], capture_output=True, text=True, env=env,
+                       timeout=120)
+    assert p.returncode == 0, p.stderr
+    assert "vs-ppo" in p.stdout and "isgps" in p.stdout
+    bad = subprocess.run([sys.executable, "-m", "sb3_gps.bench", "run", "no-such-suite"], capture_output=True,
+                         text=True, env=env, timeout=120)
+    assert bad.returncode != 0
+
+
+def test_budget_needs_a_limit_and_cli_rejects_two():
+    with pytest.raises(ValueError):
+        Budget(wall_minutes=None)
+    with pytest.raises(ValueError):
+        Budget(sim_steps=0)
+    with pytest.raises(SystemExit):
+        main(["run", "smoke", "--budget-minutes", "1", "--budget-steps", "10"])
+
+
+def test_vs_ppo_suites_use_zoo_hyperparameters():
+    from sb3_gps.bench.zoo import PPO_ZOO
+
+    assert SUITES["vs-ppo"].budget.wall_minutes == 45.0
+    assert SUITES["vs-ppo-sim"].budget.sim_steps is not None and SUITES["vs-ppo-sim"].budget.wall_minutes is None
+    for s in ("vs-ppo", "vs-ppo-sim"):
+        assert set(SUITES[s].envs) == {"Swimmer-v5", "Hopper-v5", "Walker2d-v5"}
+        assert {"cgps", "vgps", "isgps", "ppo", "sac", "a2c"} <= set(SUITES[s].algos)
+    run = plan_runs(SUITES["vs-ppo"], Path("/tmp/unused"), envs=["Hopper-v5"], algos=["ppo"])[0]
+    model = ALGORITHMS["ppo"].build(run, None)
+    h = PPO_ZOO["Hopper-v5"]
+    assert model.n_steps == h.n_steps == 512 and model.batch_size == 32 and model.gamma == 0.999
+    assert model.policy.log_std.detach().numpy() == pytest.approx(-2.0)
+
+
+# ---------------------------------------------------------------------- evaluation
+def test_evaluation_matches_a_replay_of_the_same_actions():
+    """Zero actions on Hopper: the evaluation's return, cost, fall and velocity agree with replaying the actions
+    through the env by hand (evaluation.replay_in_env) and with the GPS cost of that trajectory."""
+    settings = EvalSettings(seeds=(1000,), max_steps=300, cost_horizon=200)
+    summary = evaluate_predictor(lambda o: np.zeros(3), "Hopper-v5", settings)
+    ep = summary.episodes[0]
+    env = gym.make("Hopper-v5")
+    env.reset(seed=1000)
+    u = env.unwrapped
+    x0 = np.concatenate([u.data.qpos, u.data.qvel, u.data.act])
+    rep = replay_in_env(env, x0, np.zeros((300, 3)), seed=1000)
+    env.close()
+    cost = LocomotionCost.for_env("Hopper-v5")
+    expected_cost = float(np.sum(cost.value(rep.states[:201], np.zeros((200, 3)))))
+    assert ep.cost == pytest.approx(expected_cost, rel=1e-9)
+    assert not rep.all_healthy and ep.fell and summary.fall_rate == 1.0
+    assert ep.length == rep.steps_healthy + 1  # the step that becomes unhealthy terminates the episode
+    assert ep.ret == pytest.approx(float(np.sum(rep.rewards[: ep.length])))
+    assert ep.velocity == pytest.approx(float(np.mean(rep.x_velocity[: ep.length])))
+
+
+def test_swimmer_never_falls_and_gps_cost_reward_is_minus_the_running_cost():
+    summary = evaluate_predictor(lambda o: np.array([0.5, -0.5]), "Swimmer-v5", FAST_EVAL)
+    assert summary.fall_rate == 0.0 and all(e.length == 200 for e in summary.episodes)
+    env = GPSCostReward(gym.make("Swimmer-v5"))
+    env.reset(seed=3)
+    u = env.unwrapped
+    X = [np.concatenate([u.data.qpos, u.data.qvel, u.data.act])]
+    U = np.random.default_rng(0).uniform(-1, 1, (20, 2))
+    rewards = []
+    for a in U:
+        _, r, _, _, info = env.step(a)
+        rewards.append(r)
+        X.append(np.concatenate([u.data.qpos, u.data.qvel, u.data.act]))
+        assert "stock_reward" in info and info["stock_reward"] != r
+    running = LocomotionCost.for_env("Swimmer-v5").value(np.array(X), U)[:-1]
+    np.testing.assert_allclose(rewards, -running, rtol=1e-12)
+
+
+# ---------------------------------------------------------------------- runs
+def test_atomic_write_leaves_old_file_and_no_temp_on_failure(tmp_path):
+    path = tmp_path / "r" / "result.json"
+    write_json_atomic(path, {"a": 1})
+    with pytest.raises(TypeError):
+        write_json_atomic(path, {"a": object()})
+    assert json.loads(path.read_text()) == {"a": 1}
+    assert sorted(p.name for p in path.parent.iterdir()) == ["result.json"]
+
+
+def test_report_statistics_and_files(tmp_path):
+    def result(seed: int, ret: float) -> dict:
+        h = [{"iteration": i, "env_steps": 10 * i, "sim_steps": 100 * i, "wall_s": float(i), "ret": ret * i,
+              "cost": 5.0 - i, "fall_rate": 0.0, "velocity": 0.1, "episodes": 2} for i in range(3)]
+        return {"spec": {"suite": "s", "env_id": "Swimmer-v5", "algo": "ppo", "seed": seed},
+                "final": {"ret": ret, "cost": 2.0 * ret, "fall_rate": 0.0, "velocity": 0.1},
+                "env_steps": 100, "sim_steps": 100, "train_wall_s": 3.0, "iterations": 3, "history": h}
+    results = [result(0, 1.0), result(1, 2.0), result(2, 10.0)]
+    for r in results:
+        write_json_atomic(tmp_path / "s" / "Swimmer-v5" / "ppo" / f"seed{r['spec']['seed']}" / "result.json", r)
+    (row,) = summarize(results)
+    assert row.seeds == 3
+    assert row.stats["return"] == Stat(2.0, 1.5, 6.0)  # numpy's linear percentiles of 1, 2, 10
+    assert row.stats["cost"].median == 4.0
+    written = write_report(tmp_path)
+    md = written["report.md"].read_text()
+    assert "| s | Swimmer-v5 | ppo | 3 | 2 (4.5) |" in md
+    csv_lines = written["summary.csv"].read_text().splitlines()
+    assert len(csv_lines) == 2 and csv_lines[1].startswith("s,Swimmer-v5,ppo,3,2.0,1.5,6.0")
+    assert json.loads(written["summary.json"].read_text())[0]["stats"]["return"]["q75"] == 6.0
+    png = written["fig:s_Swimmer-v5.png"]
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+@pytest.mark.slow
+def test_run_writes_tensorboard_and_resumes_without_rerunning(tmp_path, capsys):
+    _tiny_suite("test-ppo", ("ppo",), Budget(wall_minutes=None, sim_steps=2500))
+    out = tmp_path / "bench"
+    assert main(["run", "test-ppo", "--out", str(out), "--no-progress"]) == 0
+    spec = plan_runs(SUITES["test-ppo"], out)[0]
+    res = load_result(spec)
+    assert res is not None and res["stopped_by"] == "sim_steps"
+    assert res["env_steps"] == res["sim_steps"] >= 2500
+    # periodic evaluations every 1000 env steps, then the final one on both held-out seeds
+    hist = res["history"]
+    assert [p["episodes"] for p in hist] == [1, 1, 2] and hist[-1]["ret"] == res["final"]["ret"]
+    for axis, key in (("env_steps", "env_steps"), ("sim_steps", "sim_steps"), ("iteration", "iteration")):
+        scalars = _scalars(spec.run_dir, axis)
+        for tag in ("eval/return", "eval/cost", "eval/fall_rate", "eval/velocity", "time/wall_s"):
+            assert [s for s, _ in scalars[tag]] == [p[key] for p in hist], (axis, tag)
+        np.testing.assert_allclose([v for _, v in scalars["eval/cost"]], [p["cost"] for p in hist], rtol=1e-6)
+    wall = _scalars(spec.run_dir, "wall_s")["eval/return"]
+    assert [s for s, _ in wall] == [round(p["wall_s"]) for p in hist]
+    train_dirs = list((spec.run_dir / "tb").glob("train_*"))
+    assert len(train_dirs) == 1  # the algorithm's own SB3 logs
+    mtime = spec.result_path.stat().st_mtime_ns
+    # an interrupted second seed: a partial directory without result.json is cleared and run
+    partial = spec.run_dir.parent / "seed1"
+    partial.mkdir()
+    (partial / "junk").write_text("x")
+    capsys.readouterr()
+    assert main(["run", "test-ppo", "--out", str(out), "--seeds", "2", "--no-progress"]) == 0
+    printed = capsys.readouterr().out
+    assert "2 runs, 1 finished earlier" in printed and "done earlier" in printed
+    assert spec.result_path.stat().st_mtime_ns == mtime
+    assert not (partial / "junk").exists() and (partial / "result.json").is_file()
+
+
+@pytest.mark.slow
+def test_wall_clock_budget_stops_the_run(tmp_path):
+    suite = _tiny_suite("test-wall", ("ppo",), Budget(wall_minutes=0.05))
+    spec = replace(plan_runs(suite, tmp_path)[0], evaluation=replace(FAST_EVAL, periodic_episodes=0))
+    res = execute_run(spec)
+    assert res["stopped_by"] == "wall_minutes"
+    assert 3.0 <= res["train_wall_s"] < 15.0
+
+
+@pytest.mark.slow
+def test_jobs_run_in_parallel_processes(tmp_path):
+    suite = _tiny_suite("test-jobs", ("ppo",), Budget(wall_minutes=None, sim_steps=1200))
+    specs = plan_runs(suite, tmp_path, seeds=2)
+    results = run_local(specs, jobs=2)
+    assert [r["spec"]["seed"] for r in results] == [0, 1]
+    assert all(load_result(s) is not None for s in specs)
+    assert all(not r["skipped"] and r["env_steps"] >= 1200 for r in results)
+    assert all(r["skipped"] for r in run_local(specs, jobs=2))
+
+
+@pytest.mark.slow
+def test_cut_down_smoke_suite_with_gps_and_report(tmp_path):
+    """smoke, cut down: ConstrainedGPS (1 condition, horizon 30, 1 iteration) and PPO (1 rollout), then report."""
+    smoke = SUITES["smoke"]
+    suite = register_suite(
+        replace(smoke, name="test-smoke", algos=("cgps", "ppo"), budget=Budget(wall_minutes=2.0, max_iterations=1),
+                evaluation=FAST_EVAL, gps=replace(smoke.gps, horizon=30, policy_fit_iterations=20))
+    )
+    assert main(["run", "test-smoke", "--out", str(tmp_path), "--no-progress"]) == 0
+    gps, ppo = (load_result(s) for s in plan_runs(suite, tmp_path))
+    assert gps is not None and ppo is not None
+    assert gps["iterations"] == 1 and gps["stopped_by"] == "max_iterations"
+    assert gps["sim_steps"] > gps["env_steps"] > 0  # MPC, finite differences and line searches simulate more
+    assert np.isfinite(gps["extra"]["guiding_cost"])
+    # one rollout of 4 envs x 1024 steps, and the first vec step of the next, at which the budget stops it
+    assert ppo["sim_steps"] == ppo["env_steps"] == 4 * 1024 + 4 and ppo["iterations"] == 1
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    (train,) = (tmp_path / suite.name / "Swimmer-v5" / "cgps" / "seed0" / "tb").glob("train_*")
+    acc = EventAccumulator(str(train))
+    acc.Reload()
+    assert "gps/iteration" in acc.Tags()["scalars"] and "time/sim_steps" in acc.Tags()["scalars"]
+    assert main(["report", str(tmp_path)]) == 0
+    md = (tmp_path / "report" / "report.md").read_text()
+    assert "| test-smoke | Swimmer-v5 | cgps | 1 |" in md and "| test-smoke | Swimmer-v5 | ppo | 1 |" in md
+    assert (tmp_path / "report" / "test-smoke_Swimmer-v5.png").is_file()
+
+
+@pytest.mark.slow
+def test_ray_executor_on_a_local_cluster(tmp_path):
+    ray = pytest.importorskip("ray")
+    from sb3_gps.bench.ray_executor import run_ray
+
+    suite = _tiny_suite("test-ray", ("ppo",), Budget(wall_minutes=None, sim_steps=1200))
+    specs = plan_runs(suite, tmp_path, seeds=2)
+    try:
+        ray.init(num_cpus=2, include_dashboard=False, runtime_env={"env_vars": {"PYTHONPATH": str(ROOT)}})
+        results = run_ray(specs)
+    finally:
+        ray.shutdown()
+    assert [r["spec"]["seed"] for r in results] == [0, 1]
+    assert all(load_result(s) is not None and not r["skipped"] for s, r in zip(specs, results, strict=True))
