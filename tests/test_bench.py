@@ -26,13 +26,23 @@ from sb3_gps.costs.locomotion import LocomotionCost
 from sb3_gps.evaluation import replay_in_env
 
 ROOT = Path(__file__).resolve().parents[1]
-FAST_EVAL = EvalSettings(seeds=(1000, 1001), max_steps=200, cost_horizon=100, periodic_episodes=1, periodic_every_steps=1000)
+FAST_EVAL = EvalSettings(
+    seeds=(1000, 1001), max_steps=200, cost_horizon=100, periodic_episodes=1, periodic_every_steps=1000
+)
 
 
 def _tiny_suite(name: str, algos: tuple[str, ...], budget: Budget, gps: GPSSettings | None = None) -> Suite:
     return register_suite(
-        Suite(name=name, description="test", envs=("Swimmer-v5",), algos=algos, seeds=1, budget=budget,
-              evaluation=FAST_EVAL, gps=gps or GPSSettings())
+        Suite(
+            name=name,
+            description="test",
+            envs=("Swimmer-v5",),
+            algos=algos,
+            seeds=1,
+            budget=budget,
+            evaluation=FAST_EVAL,
+            gps=gps or GPSSettings(),
+        )
     )
 
 
@@ -65,12 +75,18 @@ def test_list_names_suites_algorithms_and_envs(capsys):
 
 def test_python_m_bench_runs_the_cli():
     env = {**os.environ, "PYTHONPATH": str(ROOT)}
-    p = subprocess.run([sys.executable, "-m", "sb3_gps.bench", "list"], capture_output=True, text=True, env=env,
-                       timeout=120)
+    p = subprocess.run(
+        [sys.executable, "-m", "sb3_gps.bench", "list"], capture_output=True, text=True, env=env, timeout=120
+    )
     assert p.returncode == 0, p.stderr
     assert "vs-ppo" in p.stdout and "isgps" in p.stdout
-    bad = subprocess.run([sys.executable, "-m", "sb3_gps.bench", "run", "no-such-suite"], capture_output=True,
-                         text=True, env=env, timeout=120)
+    bad = subprocess.run(
+        [sys.executable, "-m", "sb3_gps.bench", "run", "no-such-suite"],
+        capture_output=True,
+        text=True,
+        env=env,
+        timeout=120,
+    )
     assert bad.returncode != 0
 
 
@@ -150,11 +166,30 @@ def test_atomic_write_leaves_old_file_and_no_temp_on_failure(tmp_path):
 
 def test_report_statistics_and_files(tmp_path):
     def result(seed: int, ret: float) -> dict:
-        h = [{"iteration": i, "env_steps": 10 * i, "sim_steps": 100 * i, "wall_s": float(i), "ret": ret * i,
-              "cost": 5.0 - i, "fall_rate": 0.0, "velocity": 0.1, "episodes": 2} for i in range(3)]
-        return {"spec": {"suite": "s", "env_id": "Swimmer-v5", "algo": "ppo", "seed": seed},
-                "final": {"ret": ret, "cost": 2.0 * ret, "fall_rate": 0.0, "velocity": 0.1},
-                "env_steps": 100, "sim_steps": 100, "train_wall_s": 3.0, "iterations": 3, "history": h}
+        h = [
+            {
+                "iteration": i,
+                "env_steps": 10 * i,
+                "sim_steps": 100 * i,
+                "wall_s": float(i),
+                "ret": ret * i,
+                "cost": 5.0 - i,
+                "fall_rate": 0.0,
+                "velocity": 0.1,
+                "episodes": 2,
+            }
+            for i in range(3)
+        ]
+        return {
+            "spec": {"suite": "s", "env_id": "Swimmer-v5", "algo": "ppo", "seed": seed},
+            "final": {"ret": ret, "cost": 2.0 * ret, "fall_rate": 0.0, "velocity": 0.1},
+            "env_steps": 100,
+            "sim_steps": 100,
+            "train_wall_s": 3.0,
+            "iterations": 3,
+            "history": h,
+        }
+
     results = [result(0, 1.0), result(1, 2.0), result(2, 10.0)]
     for r in results:
         write_json_atomic(tmp_path / "s" / "Swimmer-v5" / "ppo" / f"seed{r['spec']['seed']}" / "result.json", r)
@@ -231,8 +266,14 @@ def test_cut_down_smoke_suite_with_gps_and_report(tmp_path):
     """smoke, cut down: ConstrainedGPS (1 condition, horizon 30, 1 iteration) and PPO (1 rollout), then report."""
     smoke = SUITES["smoke"]
     suite = register_suite(
-        replace(smoke, name="test-smoke", algos=("cgps", "ppo"), budget=Budget(wall_minutes=2.0, max_iterations=1),
-                evaluation=FAST_EVAL, gps=replace(smoke.gps, horizon=30, policy_fit_iterations=20))
+        replace(
+            smoke,
+            name="test-smoke",
+            algos=("cgps", "ppo"),
+            budget=Budget(wall_minutes=2.0, max_iterations=1),
+            evaluation=FAST_EVAL,
+            gps=replace(smoke.gps, horizon=30, policy_fit_iterations=20),
+        )
     )
     assert main(["run", "test-smoke", "--out", str(tmp_path), "--no-progress"]) == 0
     gps, ppo = (load_result(s) for s in plan_runs(suite, tmp_path))

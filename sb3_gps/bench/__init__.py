@@ -7,6 +7,14 @@ evaluation, TensorBoard), :mod:`~sb3_gps.bench.runner` (resumable runs, process 
 :mod:`~sb3_gps.bench.ray_executor`, :mod:`~sb3_gps.bench.report` and :mod:`~sb3_gps.bench.cli`.
 """
 
-from sb3_gps.bench.config import A2CHyperparams, Budget, EvalSettings, GPSSettings, PPOHyperparams, RunSpec, SACHyperparams
+from sb3_gps.bench.config import (
+    A2CHyperparams,
+    Budget,
+    EvalSettings,
+    GPSSettings,
+    PPOHyperparams,
+    RunSpec,
+    SACHyperparams,
+)
 
 __all__ = ["A2CHyperparams", "Budget", "EvalSettings", "GPSSettings", "PPOHyperparams", "RunSpec", "SACHyperparams"]

@@ -199,8 +199,14 @@ class BenchCallback(BaseCallback):
             self.writers.write(point)
         logger.info(
             "%s: iteration %d, %d env / %d sim steps, %.0f s: return %.2f, cost %.4g, fall rate %.2f",
-            self.description, point.iteration, point.env_steps, point.sim_steps, point.wall_s, point.ret,
-            point.cost, point.fall_rate,
+            self.description,
+            point.iteration,
+            point.env_steps,
+            point.sim_steps,
+            point.wall_s,
+            point.ret,
+            point.cost,
+            point.fall_rate,
         )
         return point
 

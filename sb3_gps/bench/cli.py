@@ -38,7 +38,9 @@ def _parser() -> argparse.ArgumentParser:
     b = r.add_mutually_exclusive_group()
     b.add_argument("--budget-minutes", type=float, default=None, help="wall-clock budget per run")
     b.add_argument(
-        "--budget-steps", type=int, default=None,
+        "--budget-steps",
+        type=int,
+        default=None,
         help="simulated-step budget per run (GPS: all simulated steps; SB3 baselines: env steps)",
     )
     r.add_argument("--jobs", type=int, default=1, help="runs in parallel processes (spawned, single-threaded)")
@@ -67,9 +69,11 @@ def cmd_list() -> int:
     for s in SUITES.values():
         budget = s.budget
         _write(f"  {s.name:<12} {s.description}")
-        _write(f"  {'':<12} envs: {', '.join(s.envs)}; algos: {', '.join(s.algos)}; seeds: {s.seeds}; "
-               f"budget: wall {budget.wall_minutes} min, sim steps {budget.sim_steps}, "
-               f"iterations {budget.max_iterations}")
+        _write(
+            f"  {'':<12} envs: {', '.join(s.envs)}; algos: {', '.join(s.algos)}; seeds: {s.seeds}; "
+            f"budget: wall {budget.wall_minutes} min, sim steps {budget.sim_steps}, "
+            f"iterations {budget.max_iterations}"
+        )
     _write("Algorithms:")
     for a in ALGORITHMS.values():
         _write(f"  {a.name:<12} [{a.family}] {a.description}")
@@ -95,8 +99,13 @@ def cmd_run(args: argparse.Namespace) -> int:
     suite = SUITES[args.suite]
     progress = not args.no_progress
     specs = plan_runs(
-        suite, args.out, envs=args.envs, algos=args.algos, seeds=args.seeds,
-        budget=_budget(args, suite.budget), train_on_gps_cost=args.train_on_gps_cost,
+        suite,
+        args.out,
+        envs=args.envs,
+        algos=args.algos,
+        seeds=args.seeds,
+        budget=_budget(args, suite.budget),
+        train_on_gps_cost=args.train_on_gps_cost,
         progress=progress and args.jobs == 1 and args.executor == "local",
     )
     finished = sum(load_result(s) is not None for s in specs)
@@ -106,8 +115,10 @@ def cmd_run(args: argparse.Namespace) -> int:
     def on_result(spec: RunSpec, result: dict[str, Any]) -> None:
         f = result["final"]
         state = "done earlier" if result.get("skipped") else f"{result['train_wall_s']:.0f} s"
-        _write(f"{spec.key}: return {f['ret']:.2f}, cost {f['cost']:.4g}, fall rate {f['fall_rate']:.2f}, "
-               f"velocity {f['velocity']:.3f} ({state}, stopped by {result['stopped_by']})")
+        _write(
+            f"{spec.key}: return {f['ret']:.2f}, cost {f['cost']:.4g}, fall rate {f['fall_rate']:.2f}, "
+            f"velocity {f['velocity']:.3f} ({state}, stopped by {result['stopped_by']})"
+        )
         bar.update(1)
 
     try:

@@ -17,7 +17,15 @@ from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.vec_env import VecEnv, VecNormalize
 
 from sb3_gps.algos import ISGPS, ConstrainedGPS, VariationalGPS
-from sb3_gps.bench.config import A2CHyperparams, Budget, EvalSettings, GPSSettings, PPOHyperparams, RunSpec, SACHyperparams
+from sb3_gps.bench.config import (
+    A2CHyperparams,
+    Budget,
+    EvalSettings,
+    GPSSettings,
+    PPOHyperparams,
+    RunSpec,
+    SACHyperparams,
+)
 from sb3_gps.bench.wrappers import GPSCostReward
 from sb3_gps.bench.zoo import A2C_ZOO, PPO_ZOO, SAC_ZOO
 

@@ -212,8 +212,16 @@ def write_report(root: Path, out_dir: Path | None = None) -> dict[str, Path]:
     js = out_dir / "summary.json"
     js.write_text(
         json.dumps(
-            [{"suite": r.suite, "env": r.env, "algo": r.algo, "seeds": r.seeds,
-              "stats": {m: asdict(s) for m, s in r.stats.items()}} for r in rows],
+            [
+                {
+                    "suite": r.suite,
+                    "env": r.env,
+                    "algo": r.algo,
+                    "seeds": r.seeds,
+                    "stats": {m: asdict(s) for m, s in r.stats.items()},
+                }
+                for r in rows
+            ],
             indent=2,
         )
     )

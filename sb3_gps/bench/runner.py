@@ -136,7 +136,9 @@ def execute_run(spec: RunSpec) -> dict[str, Any]:
     done = load_result(spec)
     if done is not None:
         if done.get("spec", {}).get("budget") != asdict(spec.budget):
-            logger.warning("%s finished earlier with budget %s; not re-run", spec.key, done.get("spec", {}).get("budget"))
+            logger.warning(
+                "%s finished earlier with budget %s; not re-run", spec.key, done.get("spec", {}).get("budget")
+            )
         return {**done, "skipped": True}
     import torch as th
 

@@ -11,28 +11,61 @@ from __future__ import annotations
 
 from sb3_gps.bench.config import A2CHyperparams, PPOHyperparams, SACHyperparams
 
-ZOO_COMMITS = {"ppo": "208b6fdf3a9aa24de44b2e068c6e5f6a07d97fcc", "a2c": "c6c209e7d487635f0b835fb916ec4468142b28ff",
-               "sac": "c94924e5b31bce36920f29d3eb18b975231bdec4"}
+ZOO_COMMITS = {
+    "ppo": "208b6fdf3a9aa24de44b2e068c6e5f6a07d97fcc",
+    "a2c": "c6c209e7d487635f0b835fb916ec4468142b28ff",
+    "sac": "c94924e5b31bce36920f29d3eb18b975231bdec4",
+}
 """The rl-baselines3-zoo commits the tables were copied from."""
 
 PPO_ZOO: dict[str, PPOHyperparams] = {
     # ppo.yml "Swimmer-v4" (marked "tuned"): <<: *mujoco-defaults (normalize: true, n_timesteps: 1e6),
     # gamma 0.9999, n_envs 4, n_steps 1024, batch_size 256, learning_rate 6e-4, gae_lambda 0.98
     "Swimmer-v5": PPOHyperparams(
-        n_envs=4, normalize=True, n_timesteps=1_000_000, n_steps=1024, batch_size=256, gamma=0.9999,
-        learning_rate=6e-4, gae_lambda=0.98,
+        n_envs=4,
+        normalize=True,
+        n_timesteps=1_000_000,
+        n_steps=1024,
+        batch_size=256,
+        gamma=0.9999,
+        learning_rate=6e-4,
+        gae_lambda=0.98,
     ),
     # ppo.yml "Hopper-v4"
     "Hopper-v5": PPOHyperparams(
-        n_envs=1, normalize=True, n_timesteps=1_000_000, batch_size=32, n_steps=512, gamma=0.999,
-        learning_rate=9.80828e-05, ent_coef=0.00229519, clip_range=0.2, n_epochs=5, gae_lambda=0.99,
-        max_grad_norm=0.7, vf_coef=0.835671, log_std_init=-2.0, ortho_init=False, relu=True, net_arch=(256, 256),
+        n_envs=1,
+        normalize=True,
+        n_timesteps=1_000_000,
+        batch_size=32,
+        n_steps=512,
+        gamma=0.999,
+        learning_rate=9.80828e-05,
+        ent_coef=0.00229519,
+        clip_range=0.2,
+        n_epochs=5,
+        gae_lambda=0.99,
+        max_grad_norm=0.7,
+        vf_coef=0.835671,
+        log_std_init=-2.0,
+        ortho_init=False,
+        relu=True,
+        net_arch=(256, 256),
     ),
     # ppo.yml "Walker2d-v4" (no policy_kwargs in that entry)
     "Walker2d-v5": PPOHyperparams(
-        n_envs=1, normalize=True, n_timesteps=1_000_000, batch_size=32, n_steps=512, gamma=0.99,
-        learning_rate=5.05041e-05, ent_coef=0.000585045, clip_range=0.1, n_epochs=20, gae_lambda=0.95,
-        max_grad_norm=1.0, vf_coef=0.871923,
+        n_envs=1,
+        normalize=True,
+        n_timesteps=1_000_000,
+        batch_size=32,
+        n_steps=512,
+        gamma=0.99,
+        learning_rate=5.05041e-05,
+        ent_coef=0.000585045,
+        clip_range=0.1,
+        n_epochs=20,
+        gae_lambda=0.95,
+        max_grad_norm=1.0,
+        vf_coef=0.871923,
     ),
 }
 
@@ -51,4 +84,3 @@ SAC_ZOO: dict[str, SACHyperparams] = {
     "Hopper-v5": SACHyperparams(n_timesteps=1_000_000, learning_starts=10_000),
     "Walker2d-v5": SACHyperparams(n_timesteps=1_000_000, learning_starts=10_000),
 }
-
