@@ -27,7 +27,12 @@ from sb3_gps.evaluation import replay_in_env
 
 ROOT = Path(__file__).resolve().parents[1]
 FAST_EVAL = EvalSettings(
-    seeds=(1000, 1001), max_steps=200, cost_horizon=100, periodic_episodes=1, periodic_every_steps=1000
+    seeds=(1000, 1001),
+    max_steps=200,
+    cost_horizon=100,
+    periodic_episodes=1,
+    periodic_every_seconds=None,
+    periodic_every_steps=1000,
 )
 
 
@@ -209,16 +214,17 @@ def test_report_statistics_and_files(tmp_path):
 
 @pytest.mark.slow
 def test_run_writes_tensorboard_and_resumes_without_rerunning(tmp_path, capsys):
-    _tiny_suite("test-ppo", ("ppo",), Budget(wall_minutes=None, sim_steps=2500))
+    _tiny_suite("test-ppo", ("ppo",), Budget(wall_minutes=None, sim_steps=9000))
     out = tmp_path / "bench"
     assert main(["run", "test-ppo", "--out", str(out), "--no-progress"]) == 0
     spec = plan_runs(SUITES["test-ppo"], out)[0]
     res = load_result(spec)
     assert res is not None and res["stopped_by"] == "sim_steps"
-    assert res["env_steps"] == res["sim_steps"] >= 2500
-    # periodic evaluations every 1000 env steps, then the final one on both held-out seeds
+    assert res["env_steps"] == res["sim_steps"] == 9000  # 4 envs: 2 rollouts of 4096, then 202 vec steps
+    # periodic evaluations at the ends of the rollouts (>= 1000 env steps apart), then the final one on both seeds
     hist = res["history"]
     assert [p["episodes"] for p in hist] == [1, 1, 2] and hist[-1]["ret"] == res["final"]["ret"]
+    assert [p["env_steps"] for p in hist] == [4096, 8192, 9000] and [p["iteration"] for p in hist] == [1, 2, 2]
     for axis, key in (("env_steps", "env_steps"), ("sim_steps", "sim_steps"), ("iteration", "iteration")):
         scalars = _scalars(spec.run_dir, axis)
         for tag in ("eval/return", "eval/cost", "eval/fall_rate", "eval/velocity", "time/wall_s"):

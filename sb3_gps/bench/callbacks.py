@@ -109,9 +109,11 @@ class BenchCallback(BaseCallback):
     check at every env step; the GPS classes call ``on_step`` after each iteration, so a GPS run stops after
     the iteration that crosses a limit (and its initial trajectory planning cannot be interrupted).
 
-    Periodic evaluation: when the env steps have grown by ``settings.periodic_every_steps`` since the last
-    evaluation, ``settings.periodic_episodes`` episodes (the first held-out seeds) are run and written
-    (:class:`EvalWriters`) and kept in :attr:`history`.
+    Periodic evaluation: at the end of a collection phase (``on_rollout_end``), when the training wall-clock,
+    env steps or iterations have grown by ``settings.periodic_every_seconds`` / ``_steps`` / ``_iterations``
+    since the last evaluation, ``settings.periodic_episodes`` episodes (the first held-out seeds) are run,
+    written (:class:`EvalWriters`) and kept in :attr:`history`. The time spent evaluating is excluded from
+    :meth:`elapsed`, so it counts neither in the wall-clock budget nor on the ``wall_s`` axis.
 
     :param env_id: the env evaluated.
     :param budget: the run's budget.
@@ -145,14 +147,15 @@ class BenchCallback(BaseCallback):
         self.rollouts = 0
         self.history: list[EvalPoint] = []
         self.stopped_by: str | None = None
-        self._last_eval_steps = 0
+        self.eval_seconds = 0.0
+        self._last_eval = (0.0, 0, 0)
         self._calls = 0
         self._bar: Any = None
 
     # ------------------------------------------------------------------ counters
     def elapsed(self) -> float:
-        """Seconds since the run started."""
-        return time.perf_counter() - self.start_time
+        """Training seconds since the run started (evaluation time excluded)."""
+        return time.perf_counter() - self.start_time - self.eval_seconds
 
     def fraction(self) -> float:
         """The largest fraction of a budget limit used so far (1 = done)."""
@@ -215,9 +218,27 @@ class BenchCallback(BaseCallback):
 
         :param n_episodes: episodes, or ``None`` for every seed of the settings.
         """
+        t0 = time.perf_counter()
         summary = evaluate_predictor(model_predictor(self.model), self.env_id, self.settings, n_episodes)
         self.record(summary)
+        self.eval_seconds += time.perf_counter() - t0
+        self._last_eval = (self.elapsed(), env_steps(self.model), iterations(self.model, self.rollouts))
         return summary
+
+    def eval_due(self) -> bool:
+        """Whether a periodic evaluation is due (see the class docstring)."""
+        s = self.settings
+        if s.periodic_episodes == 0:
+            return False
+        wall, steps, its = self._last_eval
+        return (
+            (s.periodic_every_seconds is not None and self.elapsed() - wall >= s.periodic_every_seconds)
+            or (s.periodic_every_steps is not None and env_steps(self.model) - steps >= s.periodic_every_steps)
+            or (
+                s.periodic_every_iterations is not None
+                and iterations(self.model, self.rollouts) - its >= s.periodic_every_iterations
+            )
+        )
 
     # ------------------------------------------------------------------ SB3 hooks
     def _on_training_start(self) -> None:
@@ -228,6 +249,8 @@ class BenchCallback(BaseCallback):
 
     def _on_rollout_end(self) -> None:
         self.rollouts += 1
+        if self.eval_due():
+            self.evaluate_now(self.settings.periodic_episodes)
         self._update_bar()
 
     def _update_bar(self) -> None:
@@ -240,10 +263,6 @@ class BenchCallback(BaseCallback):
         self._calls += 1
         if self._calls % 64 == 0:
             self._update_bar()
-        s = self.settings
-        if s.periodic_episodes > 0 and env_steps(self.model) - self._last_eval_steps >= s.periodic_every_steps:
-            self._last_eval_steps = env_steps(self.model)
-            self.evaluate_now(s.periodic_episodes)
         reason = self.exhausted()
         if reason is not None:
             self.stopped_by = reason

@@ -20,7 +20,8 @@ class Budget:
     baselines their env steps (``num_timesteps``), which are all they simulate. This is the "equal simulated-step
     budget" of issue 13. The periodic evaluation episodes are not counted in any budget.
 
-    :param wall_minutes: wall-clock limit of training (initial trajectory planning included), or ``None``.
+    :param wall_minutes: wall-clock limit of training (initial trajectory planning included, periodic
+        evaluations excluded), or ``None``.
     :param sim_steps: simulated-step limit, or ``None``.
     :param max_iterations: iteration limit (GPS iterations, or SB3 rollout/update phases), or ``None``; suites
         use it to keep the smoke test short.
@@ -53,24 +54,37 @@ class EvalSettings:
         conditions use seeds 0..n_conditions-1).
     :param max_steps: episode length of the stock return (gymnasium's limit, 1000).
     :param cost_horizon: steps over which the GPS cost is summed (the thesis' T = 500).
-    :param periodic_episodes: episodes of each periodic evaluation during training (the first of ``seeds``).
-    :param periodic_every_steps: run a periodic evaluation when the run's env steps have grown by this much
-        since the last one (GPS: at most once per iteration, as its callbacks fire after each iteration).
+    :param periodic_episodes: episodes of each periodic evaluation during training (the first of ``seeds``);
+        0 turns periodic evaluation off.
+    :param periodic_every_seconds: evaluate when this much training wall-clock has passed since the last
+        evaluation (the default: equally dense curves on the wall-clock axis for every method), or ``None``.
+    :param periodic_every_steps: evaluate when the env steps have grown by this much, or ``None``.
+    :param periodic_every_iterations: evaluate when the iterations (GPS iterations, SB3 rollout phases) have
+        grown by this much, or ``None``.
+
+    Periodic evaluations happen at the end of a collection phase (``on_rollout_end``: after a GPS iteration,
+    after an SB3 rollout), when any of the set criteria is met. Their time is not counted as training time.
     """
 
     seeds: tuple[int, ...] = tuple(range(1000, 1020))
     max_steps: int = 1000
     cost_horizon: int = 500
     periodic_episodes: int = 3
-    periodic_every_steps: int = 20_000
+    periodic_every_seconds: float | None = 120.0
+    periodic_every_steps: int | None = None
+    periodic_every_iterations: int | None = None
 
     def __post_init__(self) -> None:
         if not self.seeds:
             raise ValueError("EvalSettings.seeds is empty")
         if self.cost_horizon > self.max_steps or self.cost_horizon < 1:
             raise ValueError(f"cost_horizon must be in [1, max_steps], got {self.cost_horizon}")
-        if self.periodic_episodes < 0 or self.periodic_every_steps < 1:
-            raise ValueError("periodic_episodes must be >= 0 and periodic_every_steps >= 1")
+        if self.periodic_episodes < 0:
+            raise ValueError(f"periodic_episodes must be >= 0, got {self.periodic_episodes}")
+        for name in ("periodic_every_seconds", "periodic_every_steps", "periodic_every_iterations"):
+            v = getattr(self, name)
+            if v is not None and not v > 0:
+                raise ValueError(f"{name} must be positive or None, got {v}")
 
 
 @dataclass(frozen=True)

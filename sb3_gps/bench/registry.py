@@ -211,7 +211,7 @@ register_suite(
         algos=(*GPS_ALGOS, "ppo"),
         seeds=1,
         budget=Budget(wall_minutes=2.5, max_iterations=3),
-        evaluation=EvalSettings(seeds=tuple(range(1000, 1005)), periodic_episodes=2, periodic_every_steps=1000),
+        evaluation=EvalSettings(seeds=tuple(range(1000, 1005)), periodic_episodes=2, periodic_every_iterations=1),
         gps=GPSSettings(n_conditions=1, horizon=100, n_training_states=3, n_samples=3, policy_fit_iterations=50),
     )
 )
