@@ -23,8 +23,10 @@ class Budget:
     :param wall_minutes: wall-clock limit of training (initial trajectory planning included, periodic
         evaluations excluded), or ``None``.
     :param sim_steps: simulated-step limit, or ``None``.
-    :param max_iterations: iteration limit (GPS iterations, or SB3 rollout/update phases), or ``None``; suites
-        use it to keep the smoke test short.
+    :param max_iterations: iteration limit, or ``None``: GPS iterations (``model.iteration``), for SB3
+        baselines their collection phases (``on_rollout_end`` calls: one PPO rollout + update; but only 5 env
+        steps of A2C and one of SAC, so an iteration limit is meaningless for those two). The ``smoke`` suite
+        uses it to keep GPS and PPO short.
     :raises ValueError: if no limit is set or a limit is not positive.
     """
 

@@ -97,13 +97,21 @@ def plan_runs(
     for a in algos:
         if a not in ALGORITHMS:
             raise KeyError(f"unknown algorithm {a!r}; registered: {sorted(ALGORITHMS)}")
+    budget = budget or suite.budget
+    tiny = [a for a in algos if a in ("a2c", "sac")]
+    if budget.max_iterations is not None and tiny:
+        logger.warning(
+            "the budget's max_iterations=%d counts collection phases of %s (5 env steps for A2C, 1 for SAC)",
+            budget.max_iterations,
+            ", ".join(tiny),
+        )
     return [
         RunSpec(
             suite=suite.name,
             env_id=env,
             algo=algo,
             seed=seed,
-            budget=budget or suite.budget,
+            budget=budget,
             evaluation=suite.evaluation,
             gps=suite.gps,
             train_on_gps_cost=train_on_gps_cost,
