@@ -7,6 +7,10 @@ Evaluation: deterministic policy episodes from ``--eval-episodes`` held-out rese
 * (b) mean forward velocity over those steps, against the guiding (trajectory-distribution mean) velocity;
 * (c) the stock return over a full 1000-step episode (termination respected).
 
+and, under ``"benchmark"``, the evaluation every method of the benchmark CLI gets
+(:func:`sb3_gps.bench.evaluation.evaluate_predictor`: stock return over 1000 steps, GPS cost over 500, fall
+rate, velocity, on the same held-out seeds).
+
 Also the policy's cost against the guiding distributions' (the thesis' "within 20 %" comparison): the task
 cost of deterministic policy rollouts from the training conditions, and of the trajectory distributions'
 mean trajectories, both over the training horizon.
@@ -29,6 +33,8 @@ import numpy as np
 
 def main() -> None:
     from sb3_gps.algos import ISGPS, ConstrainedGPS, VariationalGPS
+    from sb3_gps.bench.config import EvalSettings
+    from sb3_gps.bench.evaluation import evaluate_predictor, model_predictor
     from sb3_gps.callbacks import StopTrainingOnIterations
     from sb3_gps.evaluation import evaluate_policy_episodes, mean_forward_velocity
 
@@ -116,6 +122,8 @@ def main() -> None:
         list(range(args.eval_seed, args.eval_seed + args.eval_episodes)),
         horizon=args.horizon,
     )
+    eval_seeds = tuple(range(args.eval_seed, args.eval_seed + args.eval_episodes))
+    bench_eval = evaluate_predictor(model_predictor(model), args.env, EvalSettings(seeds=eval_seeds))
     healthy = np.mean([e.healthy_steps >= args.horizon for e in episodes])
     vel = float(np.mean([e.mean_velocity for e in episodes]))
     summary = {
@@ -136,9 +144,10 @@ def main() -> None:
         "mean_return_1000": float(np.mean([e.total_reward for e in episodes])),
         "mean_length_1000": float(np.mean([e.length for e in episodes])),
         "episodes": [asdict(e) for e in episodes],
+        "benchmark": {k: v for k, v in bench_eval.to_dict().items() if k != "episodes"},
     }
     (out / "evaluation.json").write_text(json.dumps(summary, indent=2))
-    print(json.dumps({k: v for k, v in summary.items() if k != "episodes"}, indent=2))
+    print(json.dumps({k: v for k, v in summary.items() if k != "episodes"}, indent=2))  # the script's output
 
 
 if __name__ == "__main__":
