@@ -119,6 +119,19 @@ def test_vs_ppo_suites_use_zoo_hyperparameters():
     assert model.policy.log_std.detach().numpy() == pytest.approx(-2.0)
 
 
+def test_train_on_gps_cost_runs_get_their_own_directories_and_reward(tmp_path, caplog):
+    specs = plan_runs(SUITES["vs-ppo"], tmp_path, envs=["Swimmer-v5"], algos=["cgps", "ppo"], train_on_gps_cost=True)
+    assert [s.key for s in specs] == ["vs-ppo/Swimmer-v5/cgps/seed0", "vs-ppo/Swimmer-v5/ppo-gpscost/seed0"]
+    stock = plan_runs(SUITES["vs-ppo"], tmp_path, envs=["Swimmer-v5"], algos=["ppo"])[0]
+    assert stock.run_dir != specs[1].run_dir
+    venv = ALGORITHMS["ppo"].build(specs[1], None).get_env()
+    # VecNormalize -> DummyVecEnv -> GPSCostReward -> Monitor (which so logs the stock return in rollout/)
+    assert isinstance(venv.venv.envs[0], GPSCostReward)
+    with caplog.at_level("WARNING"):
+        ALGORITHMS["a2c"].build(replace(stock, env_id="HalfCheetah-v5"), None)
+    assert "no rl-zoo3 A2C hyperparameters for HalfCheetah-v5" in caplog.text
+
+
 # ---------------------------------------------------------------------- evaluation
 def test_evaluation_matches_a_replay_of_the_same_actions():
     """Zero actions on Hopper: the evaluation's return, cost, fall and velocity agree with replaying the actions

@@ -48,7 +48,9 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--executor", choices=("local", "ray"), default="local")
     r.add_argument("--ray-address", default="auto", help="with --executor ray: the cluster ('local': start one)")
     r.add_argument(
-        "--train-on-gps-cost", action="store_true", help="train the SB3 baselines on -(GPS cost), not the stock reward"
+        "--train-on-gps-cost",
+        action="store_true",
+        help="train the SB3 baselines on -(GPS cost), not the stock reward (runs: ALGO-gpscost; GPS: no effect)",
     )
     r.add_argument("--no-progress", action="store_true", help="no progress bars")
     rep = sub.add_parser("report", help="table, CSV/JSON summaries and figures from finished runs")

@@ -195,7 +195,7 @@ class SACHyperparams:
 
 @dataclass(frozen=True)
 class RunSpec:
-    """Everything one run needs; its directory is ``out / suite / env / algo / f"seed{seed}"``.
+    """Everything one run needs; its directory is ``out / suite / env / label / f"seed{seed}"`` (:attr:`label`).
 
     :param suite: suite name.
     :param env_id: Gymnasium env id.
@@ -204,7 +204,8 @@ class RunSpec:
     :param budget: when training stops.
     :param evaluation: the evaluation settings.
     :param gps: GPS constructor settings (ignored by the SB3 baselines).
-    :param train_on_gps_cost: train SB3 baselines on ``-(GPS cost)`` instead of the stock reward.
+    :param train_on_gps_cost: train an SB3 baseline on ``-(GPS cost)`` instead of the stock reward (its runs
+        get their own directories, :attr:`label`); GPS always optimizes the GPS cost, so GPS runs leave it off.
     :param out: the benchmark's root directory.
     :param progress: show a progress bar over the run's budget (in-process runs).
     """
@@ -221,9 +222,14 @@ class RunSpec:
     progress: bool = False
 
     @property
+    def label(self) -> str:
+        """The algorithm as reported: its name, with ``-gpscost`` when trained on ``-(GPS cost)``."""
+        return f"{self.algo}-gpscost" if self.train_on_gps_cost else self.algo
+
+    @property
     def key(self) -> str:
-        """``suite/env/algo/seedN``: the run's identity and relative directory."""
-        return f"{self.suite}/{self.env_id}/{self.algo}/seed{self.seed}"
+        """``suite/env/label/seedN``: the run's identity and relative directory (:attr:`label`)."""
+        return f"{self.suite}/{self.env_id}/{self.label}/seed{self.seed}"
 
     @property
     def run_dir(self) -> Path:

@@ -7,9 +7,10 @@ suite is one :class:`Suite`. Later baselines (PolicyGradient, DAgger, CostWeight
 
 from __future__ import annotations
 
+import logging
 from collections.abc import Callable
 from dataclasses import dataclass, field
-from typing import Any, Literal
+from typing import Any, Literal, TypeVar
 
 from stable_baselines3 import A2C, PPO, SAC
 from stable_baselines3.common.base_class import BaseAlgorithm
@@ -28,6 +29,8 @@ from sb3_gps.bench.config import (
 )
 from sb3_gps.bench.wrappers import GPSCostReward
 from sb3_gps.bench.zoo import A2C_ZOO, PPO_ZOO, SAC_ZOO
+
+logger = logging.getLogger(__name__)
 
 Builder = Callable[[RunSpec, str | None], BaseAlgorithm]
 """``(run, tensorboard_log) -> model``: makes a run's model, not yet trained."""
@@ -126,6 +129,17 @@ def _gps_builder(cls: type[ConstrainedGPS] | type[VariationalGPS] | type[ISGPS])
 
 
 # ---------------------------------------------------------------------- SB3 builders
+H = TypeVar("H")
+
+
+def _zoo(table: dict[str, H], env_id: str, default: H, name: str) -> H:
+    """The rl-zoo3 entry of ``env_id``, or SB3's defaults (with a warning) for an env the table lacks."""
+    if env_id not in table:
+        logger.warning("no rl-zoo3 %s hyperparameters for %s in sb3_gps.bench.zoo; using SB3's defaults", name, env_id)
+        return default
+    return table[env_id]
+
+
 def _vec_env(run: RunSpec, n_envs: int, normalize: bool, gamma: float) -> VecEnv:
     wrapper = GPSCostReward if run.train_on_gps_cost else None
     venv = make_vec_env(run.env_id, n_envs=n_envs, seed=run.seed, wrapper_class=wrapper)
@@ -135,7 +149,7 @@ def _vec_env(run: RunSpec, n_envs: int, normalize: bool, gamma: float) -> VecEnv
 def _build_ppo(run: RunSpec, tensorboard_log: str | None) -> BaseAlgorithm:
     import torch as th
 
-    h = PPO_ZOO.get(run.env_id, PPOHyperparams())
+    h = _zoo(PPO_ZOO, run.env_id, PPOHyperparams(), "PPO")
     policy_kwargs: dict[str, Any] = {"ortho_init": h.ortho_init}
     if h.log_std_init is not None:
         policy_kwargs["log_std_init"] = h.log_std_init
@@ -164,7 +178,7 @@ def _build_ppo(run: RunSpec, tensorboard_log: str | None) -> BaseAlgorithm:
 
 
 def _build_a2c(run: RunSpec, tensorboard_log: str | None) -> BaseAlgorithm:
-    h = A2C_ZOO.get(run.env_id, A2CHyperparams())
+    h = _zoo(A2C_ZOO, run.env_id, A2CHyperparams(), "A2C")
     return A2C(
         "MlpPolicy",
         _vec_env(run, h.n_envs, h.normalize, h.gamma),
@@ -178,7 +192,7 @@ def _build_a2c(run: RunSpec, tensorboard_log: str | None) -> BaseAlgorithm:
 
 
 def _build_sac(run: RunSpec, tensorboard_log: str | None) -> BaseAlgorithm:
-    h = SAC_ZOO.get(run.env_id, SACHyperparams())
+    h = _zoo(SAC_ZOO, run.env_id, SACHyperparams(), "SAC")
     return SAC(
         "MlpPolicy",
         _vec_env(run, 1, False, h.gamma),

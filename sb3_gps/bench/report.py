@@ -87,6 +87,11 @@ def find_results(root: Path) -> list[dict[str, Any]]:
     return out
 
 
+def _label(result: dict[str, Any]) -> str:
+    spec = result["spec"]
+    return str(spec.get("label", spec["algo"]))
+
+
 def _metric(result: dict[str, Any], name: str) -> float:
     final = result["final"]
     if name in ("return", "cost", "fall_rate", "velocity"):
@@ -103,7 +108,7 @@ def summarize(results: list[dict[str, Any]]) -> list[Row]:
     groups: dict[tuple[str, str, str], list[dict[str, Any]]] = defaultdict(list)
     for r in results:
         s = r["spec"]
-        groups[(s["suite"], s["env_id"], s["algo"])].append(r)
+        groups[(s["suite"], s["env_id"], s.get("label", s["algo"]))].append(r)
     rows = []
     for (suite, env, algo), rs in sorted(groups.items()):
         stats = {m: Stat.of([_metric(r, m) for r in rs]) for m in METRICS}
@@ -153,18 +158,18 @@ def plot_curves(results: list[dict[str, Any]], out_dir: Path) -> list[Path]:
     axes_x = (("iteration", "iteration"), ("sim_steps", "simulated steps"), ("wall_s", "wall-clock (s)"))
     for (suite, env), rs in sorted(groups.items()):
         fig, axs = plt.subplots(2, 3, figsize=(13, 7), squeeze=False)
-        algos = sorted({r["spec"]["algo"] for r in rs})
+        algos = sorted({_label(r) for r in rs})
         colours = {a: f"C{i % 10}" for i, a in enumerate(algos)}
         for r in rs:
             h = r["history"]
             if not h:
                 continue
-            algo = r["spec"]["algo"]
+            algo = _label(r)
             for row, (key, label) in enumerate((("ret", "stock return"), ("cost", "GPS cost"))):
                 y = [p[key] for p in h]
                 for col, (xk, xl) in enumerate(axes_x):
                     ax = axs[row][col]
-                    first = r is next(q for q in rs if q["spec"]["algo"] == algo and q["history"])
+                    first = r is next(q for q in rs if _label(q) == algo and q["history"])
                     ax.plot([p[xk] for p in h], y, "-o", ms=3, color=colours[algo], label=algo if first else None)
                     ax.set_xlabel(xl)
                     ax.set_ylabel(label)

@@ -88,7 +88,7 @@ def plan_runs(
     :param algos: a subset of registered algorithms (default: the suite's).
     :param seeds: number of seeds (default: the suite's).
     :param budget: the budget of every run (default: the suite's).
-    :param train_on_gps_cost: train the SB3 baselines on ``-(GPS cost)``.
+    :param train_on_gps_cost: train the SB3 baselines on ``-(GPS cost)`` (GPS runs are unaffected).
     :param progress: show a per-run progress bar (in-process runs).
     :return: the run specs.
     :raises KeyError: for an unregistered algorithm.
@@ -114,7 +114,7 @@ def plan_runs(
             budget=budget,
             evaluation=suite.evaluation,
             gps=suite.gps,
-            train_on_gps_cost=train_on_gps_cost,
+            train_on_gps_cost=train_on_gps_cost and ALGORITHMS[algo].family == "sb3",
             out=Path(out),
             progress=progress,
         )
@@ -127,6 +127,7 @@ def plan_runs(
 def _spec_dict(spec: RunSpec) -> dict[str, Any]:
     d = asdict(spec)
     d["out"] = str(spec.out)
+    d["label"] = spec.label
     d.pop("progress")
     return d
 

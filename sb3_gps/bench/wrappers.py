@@ -21,7 +21,8 @@ class GPSCostReward(gym.Wrapper[Any, Any, Any, Any]):
 
     ``l`` is the running cost of ``LocomotionCost.for_env(env id)`` at the state before the step and the
     (clipped) action, so a model-free method trained on it optimizes the objective GPS optimizes (without
-    the final-state term, which has no step of its own). The stock reward is kept in ``info["stock_reward"]``.
+    the final-state term, which has no step of its own). The stock reward is kept in ``info["stock_reward"]``;
+    the benchmark puts this wrapper outside SB3's ``Monitor``, so ``rollout/ep_rew_mean`` stays the stock return.
 
     :param env: a stock MuJoCo locomotion env with a ``LocomotionCost.for_env`` default.
     :raises ValueError: if the env has no registered id.
