@@ -245,7 +245,14 @@ class BenchCallback(BaseCallback):
         if self.progress:
             from tqdm.auto import tqdm
 
-            self._bar = tqdm(total=1000, desc=self.description, leave=False, unit="‰", position=1)
+            self._bar = tqdm(
+                total=100.0,
+                desc=self.description,
+                leave=False,
+                unit="% budget",
+                position=1,
+                bar_format="{l_bar}{bar}| {n:.1f}/{total:.0f}% of budget [{elapsed}<{remaining}{postfix}]",
+            )
 
     def _on_rollout_end(self) -> None:
         self.rollouts += 1
@@ -255,8 +262,9 @@ class BenchCallback(BaseCallback):
 
     def _update_bar(self) -> None:
         if self._bar is not None:
-            n = int(1000 * self.fraction())
-            self._bar.update(max(0, n - self._bar.n))
+            n = round(100.0 * self.fraction(), 1)
+            if n > self._bar.n:
+                self._bar.update(n - self._bar.n)
             self._bar.set_postfix(env=env_steps(self.model), sim=sim_steps(self.model), refresh=False)
 
     def _on_step(self) -> bool:

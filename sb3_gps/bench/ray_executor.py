@@ -9,6 +9,8 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Callable, Iterable
+from dataclasses import replace
+from pathlib import Path
 from typing import Any
 
 from sb3_gps.bench.config import RunSpec
@@ -46,7 +48,8 @@ def run_ray(
             ray.init(num_cpus=num_cpus)
         else:
             ray.init(address=address)
-    specs = [s for s in specs]
+    # absolute directories (a task's working directory is the worker's) and no per-run bars in the workers
+    specs = [replace(s, out=Path(s.out).resolve(), progress=False) for s in specs]
     task = ray.remote(num_cpus=1)(execute_run).options(runtime_env={"env_vars": dict(SINGLE_THREAD_ENV)})
     refs = {task.remote(s): i for i, s in enumerate(specs)}
     results: list[dict[str, Any] | None] = [None] * len(specs)
