@@ -240,8 +240,9 @@ register_suite(
     )
 )
 VS_PPO_SIM_STEPS = 20_000_000
-"""Simulated-step budget of ``vs-ppo-sim``: of the order of what a 45-minute GPS run simulates on these envs
-(finite differences dominate), so the model-free methods get as many env steps as GPS simulates."""
+"""Simulated-step budget of ``vs-ppo-sim``. Provisional: a guess at what a 45-minute GPS run simulates
+(MPC planning and finite differences dominate; the smoke suite's ISGPS simulates 0.6 M steps at 1 condition
+and T = 100). Set it from the ``sim_steps`` the ``vs-ppo`` GPS runs report once they exist."""
 register_suite(
     Suite(
         name="vs-ppo-sim",
