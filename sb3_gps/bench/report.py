@@ -3,7 +3,7 @@
 Per (suite, env, algorithm) the final evaluation's metrics are summarized over seeds by their median and
 interquartile range (IQR = q75 - q25). Figures (one PNG per suite and env, in the style of the thesis'
 Figs. 5.4-5.5): mean stock return and GPS cost of the periodic evaluations against iterations, simulated
-steps and wall-clock, one line per run (one colour per algorithm).
+steps and wall-clock, one line per run (one colour per algorithm), and the final evaluation as a star.
 """
 
 from __future__ import annotations
@@ -170,7 +170,10 @@ def plot_curves(results: list[dict[str, Any]], out_dir: Path) -> list[Path]:
                 for col, (xk, xl) in enumerate(axes_x):
                     ax = axs[row][col]
                     first = r is next(q for q in rs if _label(q) == algo and q["history"])
-                    ax.plot([p[xk] for p in h], y, "-o", ms=3, color=colours[algo], label=algo if first else None)
+                    x = [p[xk] for p in h]
+                    # periodic evaluations (few episodes) as a line, the final one (all seeds) as a star
+                    ax.plot(x[:-1], y[:-1], "-o", ms=3, color=colours[algo], label=algo if first else None)
+                    ax.plot(x[-1:], y[-1:], "*", ms=9, color=colours[algo])
                     ax.set_xlabel(xl)
                     ax.set_ylabel(label)
         for ax in axs.flat:
