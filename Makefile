@@ -9,7 +9,7 @@ export OMP_NUM_THREADS := 1
 export MUJOCO_GL ?= egl
 export SDL_VIDEODRIVER ?= offscreen
 
-.PHONY: demo test lint typecheck unit install clean bench
+.PHONY: demo test lint typecheck unit install clean bench bench-smoke
 
 $(PY):
 	$(PYTHON) -m venv $(VENV)
@@ -39,6 +39,11 @@ test: lint typecheck unit
 
 bench: $(STAMP)
 	$(PY) benchmarks/bench_linearize.py
+
+# The benchmark CLI's smoke suite (every GPS class + PPO, a few iterations on Swimmer-v5) and its report.
+bench-smoke: $(STAMP)
+	$(PY) -m sb3_gps.bench run smoke --out runs/bench
+	$(PY) -m sb3_gps.bench report runs/bench
 
 clean:
 	rm -rf $(VENV) runs build *.egg-info

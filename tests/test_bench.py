@@ -277,6 +277,12 @@ def test_jobs_run_in_parallel_processes(tmp_path):
     assert [r["spec"]["seed"] for r in results] == [0, 1]
     assert all(load_result(s) is not None for s in specs)
     assert all(not r["skipped"] and r["env_steps"] >= 1200 for r in results)
+    # two worker processes, not this one, each with one torch and one BLAS thread
+    assert len({r["pid"] for r in results}) == 2 and os.getpid() not in {r["pid"] for r in results}
+    assert all(
+        r["threads"] == {"torch": 1, "OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "OMP_NUM_THREADS": "1"}
+        for r in results
+    )
     assert all(r["skipped"] for r in run_local(specs, jobs=2))
 
 

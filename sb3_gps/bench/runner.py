@@ -197,6 +197,8 @@ def execute_run(spec: RunSpec) -> dict[str, Any]:
             "history": [asdict(p) for p in cb.history],
             "extra": extra,
             "host": platform.node(),
+            "pid": os.getpid(),
+            "threads": {"torch": th.get_num_threads(), **{k: os.environ.get(k) for k in SINGLE_THREAD_ENV}},
             "finished_at": time.strftime("%Y-%m-%dT%H:%M:%SZ", time.gmtime()),
         }
     finally:
