@@ -208,6 +208,8 @@ class RunSpec:
         get their own directories, :attr:`label`); GPS always optimizes the GPS cost, so GPS runs leave it off.
     :param out: the benchmark's root directory.
     :param progress: show a progress bar over the run's budget (in-process runs).
+    :param threads: torch and GPS simulation threads of the run; ``None`` (in-process runs) uses every core,
+        the parallel executors set 1.
     """
 
     suite: str
@@ -220,6 +222,7 @@ class RunSpec:
     train_on_gps_cost: bool = False
     out: Path = Path("runs/bench")
     progress: bool = False
+    threads: int | None = None
 
     @property
     def label(self) -> str:

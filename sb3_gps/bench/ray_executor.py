@@ -49,7 +49,7 @@ def run_ray(
         else:
             ray.init(address=address)
     # absolute directories (a task's working directory is the worker's) and no per-run bars in the workers
-    specs = [replace(s, out=Path(s.out).resolve(), progress=False) for s in specs]
+    specs = [replace(s, out=Path(s.out).resolve(), progress=False, threads=1) for s in specs]
     task = ray.remote(num_cpus=1)(execute_run).options(runtime_env={"env_vars": dict(SINGLE_THREAD_ENV)})
     refs = {task.remote(s): i for i, s in enumerate(specs)}
     results: list[dict[str, Any] | None] = [None] * len(specs)

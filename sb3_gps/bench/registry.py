@@ -119,7 +119,7 @@ def _gps_builder(cls: type[ConstrainedGPS] | type[VariationalGPS] | type[ISGPS])
             "policy_fit_iterations": g.policy_fit_iterations,
             "policy_kwargs": {"net_arch": list(g.hidden)},
             "tensorboard_log": tensorboard_log,
-            "n_threads": 1,
+            "n_threads": run.threads,
         }
         if cls is ISGPS:
             return ISGPS("MlpPolicy", run.env_id, n_samples=g.n_samples, **common)

@@ -158,7 +158,8 @@ def execute_run(spec: RunSpec) -> dict[str, Any]:
         logger.info("%s: clearing an interrupted run", spec.key)
         shutil.rmtree(run_dir)
     run_dir.mkdir(parents=True)
-    th.set_num_threads(1)
+    if spec.threads is not None:
+        th.set_num_threads(spec.threads)
     start = time.perf_counter()
     algo = ALGORITHMS[spec.algo]
     writers = EvalWriters(run_dir / "tb")
@@ -171,7 +172,7 @@ def execute_run(spec: RunSpec) -> dict[str, Any]:
         if algo.family == "sb3" and spec.budget.sim_steps is not None:
             total = spec.budget.sim_steps  # model-free: simulated steps are env steps
         model.learn(total, callback=cb, tb_log_name="train")
-        train_s = time.perf_counter() - start
+        train_s = cb.elapsed()  # periodic evaluations excluded, as in the budget
         if cb.stopped_by is None:
             cb.stopped_by = "total_timesteps"
         final = cb.evaluate_now(None)
@@ -190,6 +191,7 @@ def execute_run(spec: RunSpec) -> dict[str, Any]:
             "family": algo.family,
             "stopped_by": cb.stopped_by,
             "train_wall_s": train_s,
+            "periodic_eval_wall_s": cb.eval_seconds,
             "env_steps": env_steps(model),
             "sim_steps": sim_steps(model),
             "iterations": iterations(model, cb.rollouts),
@@ -219,7 +221,8 @@ def run_local(
 ) -> list[dict[str, Any]]:
     """Run the specs in this process (``jobs=1``) or in ``jobs`` spawned single-threaded worker processes.
 
-    Finished runs are skipped; with ``jobs > 1`` the per-run progress bars are off.
+    Finished runs are skipped. In-process runs use every core (``RunSpec.threads``); with ``jobs > 1`` each
+    worker runs with one thread and the per-run progress bars are off.
 
     :param specs: the runs.
     :param jobs: parallel processes.
@@ -242,7 +245,7 @@ def run_local(
     try:
         ctx = multiprocessing.get_context("spawn")
         with ProcessPoolExecutor(max_workers=jobs, mp_context=ctx, initializer=_init_worker) as pool:
-            futures = {pool.submit(execute_run, replace(s, progress=False)): i for i, s in enumerate(specs)}
+            futures = {pool.submit(execute_run, replace(s, progress=False, threads=1)): i for i, s in enumerate(specs)}
             for fut in as_completed(futures):
                 i = futures[fut]
                 results[i] = fut.result()
