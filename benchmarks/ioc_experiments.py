@@ -7,6 +7,8 @@ Subcommands (each writes ``runs.csv``, PNG plots and ``summary.md`` into ``--out
   linear and GP local IOC, MaxEnt IRL and OptV (Figure 4.4).
 * ``fig45``: the 2-link arm with the 5x5 end-effector Gaussian grid vs the end-effector position features,
   linear and GP local IOC (plus MaxEnt and OptV on the grid features), globally optimal examples (Figure 4.5).
+* ``driving``: highway driving (§4.6.4): three driving styles learned by GP and linear local IOC, Table 4.1,
+  Fig. 4.7 and a GIF per style (``benchmarks/ioc_driving.py``; outputs in ``benchmarks/results/ioc/driving/``).
 * ``fig46``: arms with 2..8 links, a fixed number of globally optimal examples, linear and GP local IOC: cost
   loss and fit wall time per link count (Figure 4.6).
 
@@ -42,6 +44,7 @@ import argparse
 import csv
 import logging
 import math
+import sys
 import time
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass, field
@@ -643,6 +646,8 @@ def build_parser() -> argparse.ArgumentParser:
         "fig45": ("2-link arm, grid vs end-effector position features", [4, 8, 16, 32], ALL_METHODS),
         "fig46": ("arm with 2..8 links, fixed number of examples", [16], LOCAL_METHODS),
     }
+    # Listed for --help only: main() hands ``driving`` and its options to benchmarks/ioc_driving.py.
+    sub.add_parser("driving", help="highway driving styles, Table 4.1 and Fig. 4.7 (benchmarks/ioc_driving.py)")
     for name, (help_text, counts, methods) in specs.items():
         p = sub.add_parser(name, help=help_text)
         if name == "fig46":
@@ -711,11 +716,30 @@ def parse_config(argv: Sequence[str] | None = None) -> tuple[Config, bool]:
     return cfg, bool(args.verbose)
 
 
+def run_driving(argv: Sequence[str]) -> None:
+    """The ``driving`` subcommand: ``benchmarks/ioc_driving.py``'s experiment with the options ``argv``.
+
+    :param argv: the options after ``driving``.
+    """
+    import importlib.util
+
+    path = Path(__file__).with_name("ioc_driving.py")
+    spec = importlib.util.spec_from_file_location("ioc_driving", path)
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    module.main(list(argv))
+
+
 def main(argv: Sequence[str] | None = None) -> list[Run]:
     """Run one experiment from the command line (``argv``; ``None``: ``sys.argv``).
 
-    :return: the runs.
+    :return: the runs (none for ``driving``, which writes its own results).
     """
+    args = list(sys.argv[1:] if argv is None else argv)
+    if args[:1] == ["driving"]:
+        run_driving(args[1:])
+        return []
     cfg, verbose = parse_config(argv)
     logging.basicConfig(level=logging.DEBUG if verbose else logging.INFO, format="%(asctime)s %(name)s: %(message)s")
     cfg.out.mkdir(parents=True, exist_ok=True)

@@ -123,6 +123,13 @@ def test_style_cost_derivatives_match_finite_differences(style: str) -> None:
         e[i] = EPS
         lu.append((cost.value(X, U + e) - cost.value(X, U - e))[:-1] / (2 * EPS))
     np.testing.assert_allclose(d.lu, np.stack(lu, axis=-1), atol=1e-6)
+    luu = []
+    for i in range(2):
+        e = np.zeros(2)
+        e[i] = EPS
+        luu.append((cost.evaluate(X, U + e).lu - cost.evaluate(X, U - e).lu) / (2 * EPS))
+    np.testing.assert_allclose(d.luu, np.stack(luu, axis=-1), atol=1e-5)
+    assert np.all(d.lux == 0.0)
 
 
 def test_unknown_style_is_rejected() -> None:

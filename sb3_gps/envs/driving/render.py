@@ -52,7 +52,7 @@ class HighwayRenderer:
         from highway_env.road.road import Road, RoadNetwork
 
         sc = self.scenario
-        env = gym.make(
+        env: Any = gym.make(
             "highway-v0",
             render_mode="rgb_array",
             config={

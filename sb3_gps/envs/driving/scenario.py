@@ -13,7 +13,6 @@ therefore a C2 function ``c(t)`` of time with exact first and second derivatives
 from __future__ import annotations
 
 import json
-from collections.abc import Sequence
 from dataclasses import asdict, dataclass, field
 from typing import Any
 
@@ -300,7 +299,7 @@ class Scenario:
             raise ValueError(f"malformed scenario spec: {exc!r}") from exc
 
 
-def _min_clearance(scenario: Scenario, times: Sequence[float]) -> float:
+def _min_clearance(scenario: Scenario, times: ArrayLike) -> float:
     """Smallest longitudinal centre distance between two cars less than a car width apart laterally.
 
     :param scenario: the scenario.

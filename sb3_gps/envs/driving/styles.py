@@ -8,6 +8,7 @@ features (:mod:`sb3_gps.envs.driving.features`):
 * lane keeping is a pseudo-Huber of the distance to the nearest lane centre, plus a heading penalty the
   learner has no feature for;
 * leaving the road costs a cubic, not a quadratic;
+* the gas pedal also costs a quartic (the learner only has squared actions);
 * the car-proximity terms are Cauchy (``1 / (1 + q)``) or flat-topped quartic (``1 / (1 + q^2)``) bumps of
   other sizes and offsets than the learner's Gaussians.
 
@@ -77,6 +78,8 @@ class StyleParams:
     :param w_offroad: weight of the cubic off-road term.
     :param w_gas: weight of ``gas^2``.
     :param w_steer: weight of ``steer^2``.
+    :param w_gas4: weight of ``gas^4`` (a person's reluctance to floor the pedals; keeps optima inside the
+        action limits).
     :param zones: the proximity terms.
     """
 
@@ -89,6 +92,7 @@ class StyleParams:
     w_offroad: float
     w_gas: float
     w_steer: float
+    w_gas4: float = 2.0
     zones: tuple[HiddenZone, ...] = field(default_factory=tuple)
 
 
@@ -98,7 +102,7 @@ STYLE_PARAMS: dict[str, StyleParams] = {
     "aggressive": StyleParams(
         v_target=44.0,
         v_sigma=3.0,
-        w_speed=1.0,
+        w_speed=0.5,
         w_lane=0.4,
         lane_delta=0.5,
         w_heading=4.0,
@@ -109,8 +113,8 @@ STYLE_PARAMS: dict[str, StyleParams] = {
     ),
     "evasive": StyleParams(
         v_target=41.7,
-        v_sigma=4.0,
-        w_speed=1.0,
+        v_sigma=3.0,
+        w_speed=0.5,
         w_lane=0.4,
         lane_delta=0.5,
         w_heading=4.0,
@@ -222,7 +226,8 @@ class StyleCost(BaseCost):
         """
         Xa, Ua = check_trajectory(X, U, nx=6, nu=2)
         l, _, _ = self._state_terms(Xa, False)
-        act = self.params.w_gas * Ua[..., GAS] ** 2 + self.params.w_steer * Ua[..., STEER] ** 2
+        p = self.params
+        act = p.w_gas * Ua[..., GAS] ** 2 + p.w_gas4 * Ua[..., GAS] ** 4 + p.w_steer * Ua[..., STEER] ** 2
         batch = np.broadcast_shapes(l.shape[:-1], act.shape[:-1])
         out = np.array(np.broadcast_to(l, batch + l.shape[-1:]))
         out[..., :-1] += act
@@ -240,16 +245,15 @@ class StyleCost(BaseCost):
         l, g, H = self._state_terms(Xa, True)
         assert g is not None and H is not None
         wu = np.array([self.params.w_gas, self.params.w_steer])
+        w4 = self.params.w_gas4
+        gas = Ua[:, GAS]
         l = l.copy()
-        l[:T] += Ua**2 @ wu
-        return CostDerivatives(
-            l=l,
-            lx=g,
-            lu=2.0 * Ua * wu,
-            lxx=H,
-            luu=np.broadcast_to(2.0 * np.diag(wu), (T, 2, 2)).copy(),
-            lux=np.zeros((T, 2, 6)),
-        )
+        l[:T] += Ua**2 @ wu + w4 * gas**4
+        lu = 2.0 * Ua * wu
+        lu[:, GAS] += 4.0 * w4 * gas**3
+        luu = np.broadcast_to(2.0 * np.diag(wu), (T, 2, 2)).copy()
+        luu[:, GAS, GAS] += 12.0 * w4 * gas**2
+        return CostDerivatives(l=l, lx=g, lu=lu, lxx=H, luu=luu, lux=np.zeros((T, 2, 6)))
 
     def __repr__(self) -> str:
         return f"StyleCost({self.style!r}, cars={self.scenario.num_cars})"
@@ -404,7 +408,7 @@ class StyleDemonstrator:
 
 def sample_initial_states(scenario: Scenario, rng: np.random.Generator, n: int) -> Array:
     """Random ego starts at ``t = 0``: a lane (off-centre by up to 0.5 m), ``px`` in ``[0, 60]`` m clear of
-    other cars, heading within 0.02 rad, speed 26 to 40 m/s, no yaw rate.
+    other cars, heading within 0.02 rad, speed 30 to 42 m/s, no yaw rate.
 
     :param scenario: the traffic.
     :param rng: the generator.
@@ -421,7 +425,7 @@ def sample_initial_states(scenario: Scenario, rng: np.random.Generator, n: int) 
                     rng.uniform(0.0, 60.0),
                     lane * scenario.lane_width + rng.uniform(-0.5, 0.5),
                     rng.uniform(-0.02, 0.02),
-                    rng.uniform(26.0, 40.0),
+                    rng.uniform(30.0, 42.0),
                     0.0,
                     0.0,
                 ]
