@@ -59,7 +59,7 @@ from sb3_gps.envs.driving import (  # noqa: E402
     sample_initial_states,
     within_tolerance,
 )
-from sb3_gps.ioc import LocalIOC  # noqa: E402
+from sb3_gps.ioc import IOCOptimizationError, LocalIOC  # noqa: E402
 
 logger = logging.getLogger("ioc_driving")
 
@@ -80,22 +80,37 @@ def _atomic_write(path: Path, writer: Callable[[Any], None], binary: bool = Fals
     try:
         with os.fdopen(fd, "wb" if binary else "w", newline=None if binary else "") as fh:
             writer(fh)
+        os.chmod(tmp, 0o644)  # mkstemp's 0600 would make results unreadable to others
         os.replace(tmp, path)
     except BaseException:
         Path(tmp).unlink(missing_ok=True)
         raise
 
 
-def make_learner(model: str, dynamics: DrivingDynamics, scenario: Scenario) -> LocalIOC:
+def make_learner(model: str, dynamics: DrivingDynamics, scenario: Scenario, quick: bool = False) -> LocalIOC:
     """The local IOC learner of one cost model.
 
     :param model: ``"gp"`` or ``"linear"``.
     :param dynamics: the ego dynamics.
     :param scenario: the traffic (the car-zone features move with it).
+    :param quick: smoke-test settings (few iterations, a loose regularizer tolerance); not for results.
     :return: the learner.
     :raises ValueError: on an unknown model.
     """
     state, actions = driving_state_features(scenario), driving_action_features()
+    if quick:
+        linear = [*state, *actions] if model == "linear" else actions
+        return LocalIOC(
+            dynamics,
+            [*state, *actions] if model == "linear" else state,
+            model,
+            linear_features=() if model == "linear" else linear,
+            min_decrease=0.5,
+            max_iter=30,
+            max_restarts=1,
+            reg_tol=1e-2,
+            max_inducing=20,
+        )
     if model == "linear":
         return LocalIOC(dynamics, [*state, *actions], min_decrease=0.5, gtol=1e-6, ftol=1e-9, max_iter=300)
     if model == "gp":
@@ -282,9 +297,9 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     :param args: parsed options (:func:`build_parser`).
     :return: the results dict written to ``results.json``.
     """
+    styles = [check_style(s) for s in args.styles]  # before anything is written
     out: Path = args.out
     out.mkdir(parents=True, exist_ok=True)
-    styles = [check_style(s) for s in args.styles]
     scenario = Scenario.from_seed(args.scenario_seed)
     dyn = DrivingDynamics()
     T = args.horizon
@@ -315,9 +330,14 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         entry: dict[str, Any] = {"holdout": stats[style]["holdout"].as_dict(), "models": {}}
         logger.info("%s holdout: %s", style, stats[style]["holdout"])
         for model in args.models:
-            ioc = make_learner(model, dyn, scenario)
+            ioc = make_learner(model, dyn, scenario, args.quick)
             start = time.perf_counter()
-            cost = ioc.fit(train.pairs())
+            try:
+                cost = ioc.fit(train.pairs())
+            except IOCOptimizationError as exc:  # recorded, and the other fits still run
+                logger.warning("%s %s: IOC failed: %s", style, model, exc)
+                entry["models"][model] = {"error": str(exc)}
+                continue
             fit_s = time.perf_counter() - start
             start = time.perf_counter()
             planned = [plan_path(dyn, cost, scenario, x0, T) for x0 in x_hold]
@@ -345,6 +365,9 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     checks: dict[str, dict[str, Any]] = {s: {} for s in styles}
     for style in styles:
         for model in args.models:
+            if model not in stats[style]:
+                checks[style][model] = {"within": {"fit": False}, "classified": "-", "correct": False}
+                continue
             within = within_tolerance(stats[style][model], refs[style])
             cls = classify_style(stats[style][model], refs)
             checks[style][model] = {"within": within, "classified": cls, "correct": cls == style}
@@ -364,7 +387,10 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     )
     _atomic_write(out / "table.md", lambda fh: fh.write(header + table))
     rows = [
-        {"style": s, "path": kind, **stats[s][kind].as_dict()} for s in styles for kind in ("holdout", *args.models)
+        {"style": s, "path": kind, **stats[s][kind].as_dict()}
+        for s in styles
+        for kind in ("holdout", *args.models)
+        if kind in stats[s]
     ]
 
     def write_csv(fh: Any) -> None:
@@ -379,6 +405,8 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
     mid = [j for j, c in enumerate(scenario.cars) if c.lane == scenario.n_lanes // 2]
     car = mid[len(mid) // 2] if mid else 0
     for model in args.models:
+        if set(learned[model]) != set(styles):
+            continue
         plot_cost_maps(
             learned[model],
             scenario,
@@ -386,13 +414,14 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             6.5,
             car,
             out / f"fig47_{model}.png",
-            f"Learned driving costs ({MODEL_LABELS[model]}) around a car (white boxes: cars at t = 6.5 s)",
+            f"Fig. 4.7: costs {MODEL_LABELS[model]} around a car (white boxes: cars at t = 6.5 s)",
         )
     if not args.no_gif:
-        model = "gp" if "gp" in args.models else args.models[0]
         for style in styles:
+            model = next((m for m in ("gp", "linear") if m in paths[style]), None)
+            if model is None:
+                continue
             write_gif(scenario, paths[style][model][0][0], out / f"{style}.gif")
-    logger.info("\n%s", table)
     print(header + table)  # noqa: T201  (the benchmark's report)
     return results
 
@@ -413,6 +442,7 @@ def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.Argu
     p.add_argument("--scenario-seed", type=int, default=0, help="seed of the traffic")
     p.add_argument("--seed", type=int, default=0, help="seed of the starts")
     p.add_argument("--no-gif", action="store_true", help="skip the GIFs")
+    p.add_argument("--quick", action="store_true", help="smoke-test IOC settings (not for results)")
     p.add_argument("--out", type=Path, default=DEFAULT_OUT, help=f"output folder (default {DEFAULT_OUT})")
     return p
 

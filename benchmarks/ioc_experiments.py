@@ -727,6 +727,7 @@ def run_driving(argv: Sequence[str]) -> None:
     spec = importlib.util.spec_from_file_location("ioc_driving", path)
     assert spec is not None and spec.loader is not None
     module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module
     spec.loader.exec_module(module)
     module.main(list(argv))
 

@@ -204,6 +204,7 @@ class DrivingDemos:
                     scenario=np.array(self.scenario.to_json()),
                     dt=np.array(self.dt),
                 )
+            os.chmod(tmp, 0o644)  # mkstemp creates 0600
             os.replace(tmp, target)
         except BaseException:
             Path(tmp).unlink(missing_ok=True)

@@ -18,6 +18,12 @@ from sb3_gps.envs.driving.dynamics import PX, PY, THETA, TIME, V
 from sb3_gps.envs.driving.scenario import Scenario
 
 
+EGO_COLOR = (50, 200, 0)
+"""Colour of the ego car (highway-env's ego green)."""
+OTHER_COLOR = (100, 200, 255)
+"""Colour of the other cars (highway-env's blue)."""
+
+
 class HighwayRenderer:
     """Renders ``(scenario, ego state)`` frames as RGB arrays through a headless highway-env viewer.
 
@@ -97,6 +103,9 @@ class HighwayRenderer:
             Vehicle(road, [float(p[0]), float(p[1])], heading=float(h), speed=float(c.speed))
             for p, h, c in zip(cars, headings, self.scenario.cars, strict=True)
         ]
+        ego.color = EGO_COLOR
+        for car in others:
+            car.color = OTHER_COLOR
         road.vehicles = [ego, *others]
         env.vehicle = ego
         img = env.render()
