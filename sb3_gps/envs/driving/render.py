@@ -17,7 +17,6 @@ from sb3_gps.dynamics.base import Array
 from sb3_gps.envs.driving.dynamics import PX, PY, THETA, TIME, V
 from sb3_gps.envs.driving.scenario import Scenario
 
-
 EGO_COLOR = (50, 200, 0)
 """Colour of the ego car (highway-env's ego green)."""
 OTHER_COLOR = (100, 200, 255)
