@@ -158,3 +158,29 @@ def test_render_rgb_array() -> None:
     assert img.std() > 0  # not a blank frame
     env.close()
     assert DrivingEnv().render() is None
+
+
+@pytest.mark.slow
+def test_import_sb3_gps_alone_registers_in_a_fresh_interpreter() -> None:
+    import subprocess
+
+    code = (
+        "import sys, gymnasium as gym, sb3_gps\n"
+        "assert 'sb3_gps.envs' not in sys.modules\n"
+        "for name in ('sb3_gps/Driving-v0', 'sb3_gps/PlanarNavigation-v0', 'sb3_gps/RobotArm-v0'):\n"
+        "    gym.make(name).reset(seed=0)\n"
+        "print('ok')\n"
+    )
+    res = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120)
+    assert res.returncode == 0, res.stderr
+    assert res.stdout.strip() == "ok"
+
+
+def test_ppo_trains_on_the_reward() -> None:
+    from stable_baselines3 import PPO
+
+    env = gym.make("sb3_gps/Driving-v0", horizon=32)
+    model = PPO("MlpPolicy", env, n_steps=64, batch_size=32, n_epochs=1, seed=0, device="cpu")
+    model.learn(total_timesteps=128)
+    action, _ = model.predict(env.reset(seed=1)[0], deterministic=True)
+    assert env.action_space.shape == np.shape(action)
