@@ -291,6 +291,91 @@ def markdown_table(stats: dict[str, dict[str, PathStats]], checks: dict[str, dic
     return "\n".join(lines) + "\n"
 
 
+def report(
+    results: dict[str, Any],
+    stats: dict[str, dict[str, PathStats]],
+    styles: Sequence[str],
+    models: Sequence[str],
+    out: Path,
+) -> str:
+    """The acceptance checks, ``table.md``, ``stats.csv`` and ``results.json`` from the statistics.
+
+    :param results: the results dict (its ``"styles"`` entries get the checks, and a ``"summary"`` is set).
+    :param stats: ``stats[style][kind]`` for ``"holdout"`` and each fitted model.
+    :param styles: the styles.
+    :param models: the cost models.
+    :param out: the output folder.
+    :return: the table's markdown (with its header).
+    """
+    # Acceptance checks: tolerances against the style's own holdout, and nearest-holdout classification.
+    refs = {s: stats[s]["holdout"] for s in styles}
+    checks: dict[str, dict[str, Any]] = {s: {} for s in styles}
+    for style in styles:
+        for model in models:
+            if model not in stats[style]:
+                checks[style][model] = {"within": {"fit": False}, "classified": "-", "correct": False}
+                continue
+            within = within_tolerance(stats[style][model], refs[style])
+            cls = classify_style(stats[style][model], refs)
+            checks[style][model] = {"within": within, "classified": cls, "correct": cls == style}
+            results["styles"][style]["models"][model]["within_tolerance"] = within
+            results["styles"][style]["models"][model]["classified_as"] = cls
+    results["summary"] = {
+        model: {
+            "all_within_tolerance": all(all(checks[s][model]["within"].values()) for s in styles),
+            "all_classified_correctly": all(checks[s][model]["correct"] for s in styles),
+        }
+        for model in models
+    }
+    cfg = results["settings"]
+    n, seconds = cfg["n_holdout"], cfg["horizon_steps"] * cfg["dt"]
+    header = (
+        f"Table 4.1 layout: {n} holdout starts per style, {seconds:g} s each; times are totals over the {n} paths, "
+        "speeds their mean. Tolerance: speed within 5 %, times within 25 % or 1.5 s, whichever is larger.\n\n"
+    )
+    table = header + markdown_table(stats, checks)
+    _atomic_write(out / "table.md", lambda fh: fh.write(table))
+    rows = [
+        {"style": s, "path": kind, **stats[s][kind].as_dict()}
+        for s in styles
+        for kind in ("holdout", *models)
+        if kind in stats[s]
+    ]
+
+    def write_csv(fh: Any) -> None:
+        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+
+    _atomic_write(out / "stats.csv", write_csv)
+    _atomic_write(out / "results.json", lambda fh: json.dump(results, fh, indent=1))
+    return table
+
+
+def report_only(out: Path) -> str:
+    """Redo :func:`report` from an earlier run's ``results.json`` (no demos, fits or plans).
+
+    :param out: the output folder of that run.
+    :return: the table.
+    :raises SystemExit: if there is no ``results.json``.
+    """
+    path = out / "results.json"
+    if not path.exists():
+        raise SystemExit(f"--report-only needs {path} from an earlier run")
+    results = json.loads(path.read_text())
+    styles = list(results["styles"])
+    models = list(results["settings"]["models"])
+    stats: dict[str, dict[str, PathStats]] = {}
+    for style, entry in results["styles"].items():
+        stats[style] = {"holdout": PathStats(**entry["holdout"])}
+        for model, m in entry["models"].items():
+            if "stats" in m:
+                stats[style][model] = PathStats(**m["stats"])
+    table = report(results, stats, styles, models, out)
+    print(table)  # noqa: T201  (the benchmark's report)
+    return table
+
+
 def run(args: argparse.Namespace) -> dict[str, Any]:
     """The experiment (module docstring).
 
@@ -360,46 +445,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                 entry["models"][model]["gp_lambda"] = res.gp.lam.tolist()
             logger.info("%s %s: %s (fit %.0fs, plan %.0fs)", style, model, stats[style][model], fit_s, plan_s)
         results["styles"][style] = entry
-    # Acceptance checks: tolerances against the style's own holdout, and nearest-holdout classification.
-    refs = {s: stats[s]["holdout"] for s in styles}
-    checks: dict[str, dict[str, Any]] = {s: {} for s in styles}
-    for style in styles:
-        for model in args.models:
-            if model not in stats[style]:
-                checks[style][model] = {"within": {"fit": False}, "classified": "-", "correct": False}
-                continue
-            within = within_tolerance(stats[style][model], refs[style])
-            cls = classify_style(stats[style][model], refs)
-            checks[style][model] = {"within": within, "classified": cls, "correct": cls == style}
-            results["styles"][style]["models"][model]["within_tolerance"] = within
-            results["styles"][style]["models"][model]["classified_as"] = cls
-    results["summary"] = {
-        model: {
-            "all_within_tolerance": all(all(checks[s][model]["within"].values()) for s in styles),
-            "all_classified_correctly": all(checks[s][model]["correct"] for s in styles),
-        }
-        for model in args.models
-    }
-    table = markdown_table(stats, checks)
-    header = (
-        f"Table 4.1 layout: {args.n_holdout} holdout starts per style, {T * dyn.dt:g} s each; times are totals over "
-        f"the {args.n_holdout} paths, speeds their mean. Tolerance: speed within 5 %, times within 25 % or 1.5 s.\n\n"
-    )
-    _atomic_write(out / "table.md", lambda fh: fh.write(header + table))
-    rows = [
-        {"style": s, "path": kind, **stats[s][kind].as_dict()}
-        for s in styles
-        for kind in ("holdout", *args.models)
-        if kind in stats[s]
-    ]
-
-    def write_csv(fh: Any) -> None:
-        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
-        w.writeheader()
-        w.writerows(rows)
-
-    _atomic_write(out / "stats.csv", write_csv)
-    _atomic_write(out / "results.json", lambda fh: json.dump(results, fh, indent=1))
+    table = report(results, stats, styles, list(args.models), out)
     # Fig. 4.7 maps around one car in the middle lane at t = 6.5 s, ego at each style's holdout speed.
     speeds = {s: stats[s]["holdout"].speed_kmh / 3.6 for s in styles}
     mid = [j for j, c in enumerate(scenario.cars) if c.lane == scenario.n_lanes // 2]
@@ -422,7 +468,7 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             if model is None:
                 continue
             write_gif(scenario, paths[style][model][0][0], out / f"{style}.gif")
-    print(header + table)  # noqa: T201  (the benchmark's report)
+    print(table)  # noqa: T201  (the benchmark's report)
     return results
 
 
@@ -443,6 +489,9 @@ def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.Argu
     p.add_argument("--seed", type=int, default=0, help="seed of the starts")
     p.add_argument("--no-gif", action="store_true", help="skip the GIFs")
     p.add_argument("--quick", action="store_true", help="smoke-test IOC settings (not for results)")
+    p.add_argument(
+        "--report-only", action="store_true", help="redo the checks and tables from --out's results.json (no fits)"
+    )
     p.add_argument("--out", type=Path, default=DEFAULT_OUT, help=f"output folder (default {DEFAULT_OUT})")
     return p
 
@@ -457,6 +506,9 @@ def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
     if min(args.n_train, args.n_holdout, args.horizon) < 1:
         raise SystemExit("--n-train, --n-holdout and --horizon must be positive")
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
+    if args.report_only:
+        report_only(args.out)
+        return json.loads((args.out / "results.json").read_text())
     return run(args)
 
 

@@ -54,6 +54,10 @@ def test_driving_subcommand_writes_its_outputs(tmp_path: Path) -> None:
     first = (out / "table.md").read_text()
     _load().main([*args, "--no-gif"])
     assert (out / "table.md").read_text() == first
+    # --report-only rebuilds the checks and tables from results.json alone.
+    (out / "table.md").unlink()
+    _load().main(["driving", "--report-only", "--out", str(out)])
+    assert (out / "table.md").read_text() == first
 
 
 def test_unknown_style_is_rejected(tmp_path: Path) -> None:

@@ -80,21 +80,23 @@ def path_stats(paths: Sequence[tuple[Array, Array]], scenario: Scenario, dt: flo
     """
     if len(paths) == 0:
         raise ValueError("path_stats needs at least one path")
-    speeds, behind_s, front_s = [], 0.0, 0.0
+    speeds: list[float] = []
+    behind_s, front_s = 0, 0
     for X, U in paths:
         Xa = np.asarray(X, dtype=np.float64)
         T = np.shape(U)[0]
         speeds.append(float(np.mean(Xa[:, V])))
         behind, front = proximity_masks(Xa[:T], scenario)
-        behind_s += float(np.sum(behind)) * dt
-        front_s += float(np.sum(front)) * dt
-    return PathStats(float(np.mean(speeds)) * MS_TO_KMH, behind_s, front_s, len(paths))
+        behind_s += int(np.sum(behind))
+        front_s += int(np.sum(front))
+    # Step counts times dt, rounded so that 51 steps are 5.1 s and not 5.1000000000000005 s.
+    return PathStats(float(np.mean(speeds)) * MS_TO_KMH, round(behind_s * dt, 9), round(front_s * dt, 9), len(paths))
 
 
 def within_tolerance(learned: PathStats, reference: PathStats) -> dict[str, bool]:
     """The issue's acceptance test per statistic.
 
-    Speed within 5 %; each time within 25 % or 1.5 s, whichever is larger.
+    Speed within 5 %; each time within 25 % or 1.5 s, whichever is larger (with a 1e-9 s slack for rounding).
 
     :param learned: statistics of the learned paths.
     :param reference: statistics of the holdout demonstrations.
@@ -102,7 +104,7 @@ def within_tolerance(learned: PathStats, reference: PathStats) -> dict[str, bool
     """
 
     def time_ok(a: float, b: float) -> bool:
-        return abs(a - b) <= max(0.25 * abs(b), 1.5)
+        return abs(a - b) <= max(0.25 * abs(b), 1.5) + 1e-9
 
     return {
         "speed": abs(learned.speed_kmh - reference.speed_kmh) <= 0.05 * abs(reference.speed_kmh),

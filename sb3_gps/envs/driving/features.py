@@ -32,6 +32,14 @@ _ZONE_IDX = np.array([PX, PY, TIME])
 
 
 def _zeros(T: int, k: int, ndx: int = 6, nu: int = 2) -> FeatureDerivatives:
+    """An all-zero derivative block.
+
+    :param T: number of actions.
+    :param k: number of features.
+    :param ndx: tangent state size.
+    :param nu: control size.
+    :return: the block.
+    """
     return FeatureDerivatives(
         f=np.zeros((T + 1, k)),
         fx=np.zeros((T + 1, k, ndx)),
@@ -43,6 +51,14 @@ def _zeros(T: int, k: int, ndx: int = 6, nu: int = 2) -> FeatureDerivatives:
 
 
 def _check_states(X: Array, U: Array, batched: bool) -> tuple[Array, Array]:
+    """Validate a driving trajectory (6 states, 2 actions).
+
+    :param X: states ``[..., T + 1, 6]``.
+    :param U: actions ``[..., T, 2]``.
+    :param batched: whether leading batch dimensions are allowed.
+    :return: both as float arrays.
+    :raises ValueError: on wrong shapes.
+    """
     Xa, Ua = check_trajectory(X, U, nx=6, nu=2, batched=batched)
     return Xa, Ua
 

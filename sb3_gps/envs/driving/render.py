@@ -50,6 +50,7 @@ class HighwayRenderer:
         self._env: Any = None
 
     def _setup(self) -> None:
+        """Create the headless highway-env viewer and replace its road by this scenario's lanes."""
         os.environ.setdefault("SDL_VIDEODRIVER", "offscreen")
         import gymnasium as gym
         import highway_env  # noqa: F401  (registers highway-v0)
