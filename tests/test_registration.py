@@ -38,6 +38,12 @@ FRESH_INTERPRETER = textwrap.dedent(
     assert obs.shape == (6,) and env.observation_space.contains(obs) and not terminated
     env.close()
 
+    env = gym.make("sb3_gps/Driving-v0")
+    obs, _ = env.reset(seed=0)
+    obs, reward, terminated, truncated, _ = env.step(env.action_space.sample())
+    assert type(env.unwrapped).__name__ == "DrivingEnv" and env.observation_space.contains(obs)
+    env.close()
+
     # Registration is idempotent: a re-import does not override the ids (Gymnasium would warn).
     with warnings.catch_warnings(record=True) as caught:
         warnings.simplefilter("always")
@@ -54,4 +60,6 @@ def test_import_sb3_gps_registers_every_env_in_a_fresh_interpreter() -> None:
         [sys.executable, "-c", FRESH_INTERPRETER], capture_output=True, text=True, timeout=300, check=False
     )
     assert proc.returncode == 0, f"stdout:\n{proc.stdout}\nstderr:\n{proc.stderr}"
-    assert proc.stdout.strip().splitlines()[-1] == "ok ['sb3_gps/PlanarNavigation-v0', 'sb3_gps/RobotArm-v0']"
+    assert proc.stdout.strip().splitlines()[-1] == (
+        "ok ['sb3_gps/Driving-v0', 'sb3_gps/PlanarNavigation-v0', 'sb3_gps/RobotArm-v0']"
+    )
