@@ -22,6 +22,7 @@ from numpy.typing import ArrayLike
 from sb3_gps.dynamics.analytic import LinearDynamics
 from sb3_gps.dynamics.base import Array
 from sb3_gps.envs.point_features import PointMap
+from sb3_gps.envs.reset import initial_state
 from sb3_gps.envs.trough_peaks import TroughPeaksCost, TroughPeaksLayout
 from sb3_gps.ioc.features import ActionSquared, Feature
 from sb3_gps.ioc.grid import StateGrid, action_grid
@@ -200,12 +201,7 @@ class TroughPeaksEnv(gym.Env[Array, Array], ABC):
         :raises ValueError: if ``options["state"]`` has the wrong shape or is not finite.
         """
         super().reset(seed=seed)
-        if options is not None and "state" in options:
-            x0 = np.array(options["state"], dtype=np.float64)
-            if x0.shape != (self._dynamics.nx,) or not np.all(np.isfinite(x0)):
-                raise ValueError(f"options['state'] must be a finite [nx={self._dynamics.nx}] state, got {x0!r}")
-        else:
-            x0 = self.sample_initial_states(self.np_random, 1)[0]
+        x0 = initial_state(options, self._dynamics.nx, lambda: self.sample_initial_states(self.np_random, 1)[0])
         self._state = x0
         self._t = 0
         return self._state.copy(), {}

@@ -32,6 +32,7 @@ from sb3_gps.envs.driving.evaluation import proximity_masks
 from sb3_gps.envs.driving.features import SpeedFeatures, driving_action_features, driving_state_features
 from sb3_gps.envs.driving.scenario import Scenario
 from sb3_gps.envs.driving.styles import sample_initial_states
+from sb3_gps.envs.reset import initial_state
 from sb3_gps.ioc import Feature, LinearFeatureCost
 
 DEFAULT_COST_WEIGHTS = np.array([0.0, 1.0, 0.5, 10.0, 5.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.1, 0.1])
@@ -130,12 +131,7 @@ class DrivingEnv(gym.Env[Array, Array]):
         :raises ValueError: on a bad ``options["state"]``.
         """
         super().reset(seed=seed)
-        if options is not None and "state" in options:
-            x0 = np.array(options["state"], dtype=np.float64)
-            if x0.shape != (6,) or not np.all(np.isfinite(x0)):
-                raise ValueError(f"options['state'] must be a finite [6] state, got {options['state']!r}")
-        else:
-            x0 = self.sample_initial_states(self.np_random, 1)[0]
+        x0 = initial_state(options, 6, lambda: self.sample_initial_states(self.np_random, 1)[0])
         self._state = x0
         self._t = 0
         return self._state.copy(), {}
