@@ -13,6 +13,14 @@ from sb3_gps._registration import ENV_ENTRY_POINTS, register_envs  # noqa: E402
 
 register_envs()
 
-from sb3_gps.algos import ISGPS, ConstrainedGPS, VariationalGPS  # noqa: E402  (after __version__, which it does not need)
+from sb3_gps.algos import ISGPS, ConstrainedGPS, MPCGuidedGPS, VariationalGPS  # noqa: E402  (after __version__, which it does not need)
 
-__all__ = ["ENV_ENTRY_POINTS", "ISGPS", "ConstrainedGPS", "VariationalGPS", "__version__", "register_envs"]
+__all__ = [
+    "ENV_ENTRY_POINTS",
+    "ISGPS",
+    "ConstrainedGPS",
+    "MPCGuidedGPS",
+    "VariationalGPS",
+    "__version__",
+    "register_envs",
+]

@@ -2,7 +2,17 @@
 
 from __future__ import annotations
 
+import logging
+from collections.abc import Sequence
+from pathlib import Path
+
+import numpy as np
+import torch as th
 from stable_baselines3.common.callbacks import BaseCallback
+
+from sb3_gps.evaluation import evaluate_policy_episodes
+
+logger = logging.getLogger(__name__)
 
 
 class StopTrainingOnIterations(BaseCallback):
@@ -29,3 +39,78 @@ class StopTrainingOnIterations(BaseCallback):
     def _on_step(self) -> bool:
         iteration = int(getattr(self.model, "iteration", 0))
         return iteration < self.max_iterations
+
+
+class KeepBestPolicy(BaseCallback):
+    """Keep the policy that scored best on held-out reset seeds during training, as ``EvalCallback`` keeps its
+    best model, and put it back into the model when training ends.
+
+    A GPS iteration can make the policy worse (ConstrainedGPS' Swimmer-v5 cost jumps between 270 and
+    310-420 from one iteration to the next), so the last iteration's policy is a lottery ticket. After every
+    collection phase (the initialization and each iteration: GPS calls ``on_rollout_end`` there) the
+    deterministic policy runs one episode from each of ``seeds`` in a fresh ``env_id`` env
+    (:func:`~sb3_gps.evaluation.evaluate_policy_episodes`), and the parameters with the best mean stock return
+    are kept. Choose ``seeds`` apart from both the training conditions and the seeds of the final evaluation,
+    or the selection leaks into the reported number.
+
+    :param env_id: the registered env to evaluate on.
+    :param seeds: held-out reset seeds (default 2000-2004).
+    :param max_steps: episode length (default 1000, gymnasium's stock limit).
+    :param restore_at_end: load the best parameters into the model when training ends (default ``True``).
+    :param best_model_save_path: also ``model.save`` here each time the best improves, or ``None``.
+    :param verbose: SB3's verbosity.
+    :raises ValueError: for no seeds or ``max_steps < 1``.
+    """
+
+    def __init__(
+        self,
+        env_id: str,
+        seeds: Sequence[int] = tuple(range(2000, 2005)),
+        max_steps: int = 1000,
+        restore_at_end: bool = True,
+        best_model_save_path: str | Path | None = None,
+        verbose: int = 0,
+    ) -> None:
+        super().__init__(verbose=verbose)
+        if len(seeds) == 0 or max_steps < 1:
+            raise ValueError(f"need at least one seed and max_steps >= 1, got {list(seeds)}, {max_steps}")
+        self.env_id = env_id
+        self.seeds = [int(s) for s in seeds]
+        self.max_steps = int(max_steps)
+        self.restore_at_end = bool(restore_at_end)
+        self.best_model_save_path = None if best_model_save_path is None else Path(best_model_save_path)
+        self.best_return = -np.inf
+        self.best_iteration = -1
+        self.evaluations: list[tuple[int, float]] = []
+        self._best_state: dict[str, th.Tensor] | None = None
+
+    def _on_step(self) -> bool:
+        return True
+
+    def _on_rollout_end(self) -> None:
+        model = self.model
+        episodes = evaluate_policy_episodes(
+            lambda o: model.predict(o, deterministic=True)[0], self.env_id, self.seeds, max_steps=self.max_steps
+        )
+        score = float(np.mean([ep.total_reward for ep in episodes]))
+        iteration = int(getattr(model, "iteration", 0))
+        self.evaluations.append((iteration, score))
+        self.logger.record("best/eval_return", score)
+        if score > self.best_return:
+            self.best_return, self.best_iteration = score, iteration
+            self._best_state = {k: v.detach().clone() for k, v in model.policy.state_dict().items()}
+            if self.best_model_save_path is not None:
+                self.best_model_save_path.parent.mkdir(parents=True, exist_ok=True)
+                model.save(self.best_model_save_path)
+        self.logger.record("best/best_return", self.best_return)
+        self.logger.record("best/best_iteration", self.best_iteration)
+
+    def _on_training_end(self) -> None:
+        if self.restore_at_end and self._best_state is not None:
+            self.model.policy.load_state_dict(self._best_state)
+            if self.verbose:
+                logger.info(
+                    "KeepBestPolicy: restored iteration %d's policy (held-out return %.1f)",
+                    self.best_iteration,
+                    self.best_return,
+                )

@@ -43,7 +43,23 @@ def temperature_factor_for_action_std(
     :return: the factor.
     :raises ValueError: if ``action_std`` is not positive.
     """
+    return temperature_factor_for_covariances(controller.cov, action_std, half_range)
+
+
+def temperature_factor_for_covariances(cov: Array, action_std: float, half_range: Array) -> float:
+    """:func:`temperature_factor_for_action_std` for action covariances ``[..., nu, nu]`` of any origin (e.g. a
+    replanning teacher's local Gaussians at visited states).
+
+    :param cov: action covariances, proportional to the temperature.
+    :param action_std: the wanted median action std, as a fraction of half the control range.
+    :param half_range: half the control range ``[nu]``.
+    :return: the factor.
+    :raises ValueError: if ``action_std`` is not positive or the covariances have no positive diagonal.
+    """
     if not action_std > 0.0:
         raise ValueError(f"action_std must be positive, got {action_std}")
-    std = np.sqrt(np.diagonal(controller.cov, axis1=1, axis2=2)) / half_range
-    return float((action_std / np.median(std)) ** 2)
+    std = np.sqrt(np.diagonal(np.asarray(cov, dtype=np.float64), axis1=-2, axis2=-1)) / half_range
+    median = float(np.median(std))
+    if not (median > 0.0 and np.isfinite(median)):
+        raise ValueError(f"the covariances' median action std is {median}; cannot calibrate a temperature")
+    return float((action_std / median) ** 2)

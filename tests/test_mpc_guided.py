@@ -1,0 +1,180 @@
+"""MPCGuidedGPS: the DAgger schedule, the aggregated labels, the fit's closed forms, the dual step, the
+safeguards, exact resume, bad input and, on InvertedPendulum-v5, behaviour from held-out starts."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+from sb3_gps import MPCGuidedGPS
+from sb3_gps.algos.label_buffer import LabelBuffer
+from sb3_gps.algos.mpc_guided import MixingSchedule
+from sb3_gps.callbacks import StopTrainingOnIterations
+from sb3_gps.costs.quadratic import QuadraticCost
+from sb3_gps.evaluation import evaluate_policy_episodes
+from sb3_gps.trajopt.teacher import TeacherLabel, TeacherSettings
+
+PENDULUM = "InvertedPendulum-v5"
+
+
+def pendulum_cost() -> QuadraticCost:
+    """Cart at 0, pole upright, cheap force: a cost whose short-horizon plan balances the pole."""
+    Q = np.diag([1.0, 10.0, 0.1, 0.1])
+    return QuadraticCost(Q=Q, R=np.array([[0.1]]), Qf=Q)
+
+
+def small_model(**kwargs: object) -> MPCGuidedGPS:
+    settings = TeacherSettings(horizon=10, iterations_per_replan=1, replan_every=1, initial_iterations=5)
+    defaults: dict[str, object] = dict(
+        cost=pendulum_cost(),
+        teacher_settings=settings,
+        n_conditions=1,
+        horizon=15,
+        seed=3,
+        n_threads=1,
+        policy_kwargs={"net_arch": [8]},
+        policy_fit_iterations=10,
+    )
+    defaults.update(kwargs)
+    return MPCGuidedGPS("MlpPolicy", PENDULUM, **defaults)  # type: ignore[arg-type]
+
+
+# ---------------------------------------------------------------------------------------------- pieces
+def test_mixing_schedule_is_dagger_geometric_decay_with_floor() -> None:
+    s = MixingSchedule(initial=1.0, decay=0.5, minimum=0.1)
+    assert [s.beta(k) for k in range(5)] == [1.0, 0.5, 0.25, 0.125, 0.1]
+    with pytest.raises(ValueError, match="minimum"):
+        MixingSchedule(initial=0.2, minimum=0.5)
+    with pytest.raises(ValueError):
+        MixingSchedule(decay=1.5)
+
+
+def test_label_buffer_drops_bad_rows_and_keeps_the_newest() -> None:
+    buf = LabelBuffer(obs_dim=2, action_dim=2, capacity=5)
+    obs = np.arange(8.0).reshape(4, 2)
+    mean = np.ones((4, 2))
+    prec = np.broadcast_to(np.eye(2), (4, 2, 2)).copy()
+    mean[1, 0] = np.nan  # not finite
+    prec[2] = np.diag([1.0, -1.0])  # indefinite
+    assert buf.add(obs, mean, prec, iteration=0) == 2
+    assert len(buf) == 2
+    np.testing.assert_array_equal(buf.obs, obs[[0, 3]])
+    more = np.full((4, 2), 7.0)
+    assert buf.add(more, np.zeros((4, 2)), np.broadcast_to(np.eye(2), (4, 2, 2)), iteration=1) == 0
+    assert len(buf) == 5  # capacity: the oldest row went
+    np.testing.assert_array_equal(buf.obs[0], obs[3])
+    np.testing.assert_array_equal(buf.iteration, [0, 1, 1, 1, 1])
+    copy = LabelBuffer(2, 2, 5)
+    copy.load_arrays(buf.to_arrays())
+    np.testing.assert_array_equal(copy.precision, buf.precision)
+    with pytest.raises(ValueError, match="labels must be"):
+        buf.add(np.zeros((3, 2)), np.zeros((2, 2)), np.zeros((3, 2, 2)), iteration=2)
+
+
+def test_bad_input_is_named() -> None:
+    with pytest.raises(TypeError, match="Box"):
+        MPCGuidedGPS("MlpPolicy", "CartPole-v1")
+    with pytest.raises(ValueError, match="demonstrations"):
+        small_model(demonstrations=[(np.zeros((16, 4)), np.zeros((15, 1)))])
+    with pytest.raises(ValueError, match="exploration_std"):
+        small_model(exploration_std=-0.1)
+    with pytest.raises(ValueError, match="lambda"):
+        small_model(lambda_init=2.0, lambda_max=1.0)
+
+
+# ---------------------------------------------------------------------------------------------- the iteration
+def test_fit_covariance_and_dual_step_follow_their_closed_forms(monkeypatch: pytest.MonkeyPatch) -> None:
+    model = small_model(lambda_init=0.2, dual_step_size=0.1, kl_target=0.5, lambda_max=1.0)
+    model.learn(1)  # initialization only: one pure-teacher episode, the first fit
+    assert model.labels is not None
+    P = model.labels.precision
+    # sigma_j^2 = N / sum_n (P_n)_jj minimizes sum_n tr(Sigma P_n) - log|Sigma| over diagonal Sigma.
+    np.testing.assert_allclose(model.policy.action_std() ** 2, 1.0 / np.mean(P[:, np.arange(1), np.arange(1)], axis=0))
+    lam_before = model.lam
+    monkeypatch.setattr(model, "_policy_kl", lambda episodes: 3.0)
+    model.learn(1, reset_num_timesteps=False, callback=StopTrainingOnIterations(1))
+    assert model.lam == pytest.approx(min(lam_before + 0.1 * (3.0 - 0.5), 1.0))
+
+
+def test_non_finite_teacher_labels_never_reach_the_fit(monkeypatch: pytest.MonkeyPatch) -> None:
+    model = small_model(temperature=1.0)  # no calibration, which would rebuild the teacher
+    teacher = model.teacher()
+    real_label = teacher.label
+
+    def every_other_label_broken(t: int, x: np.ndarray, penalty: object = None) -> TeacherLabel:
+        lab = real_label(t, x, penalty)  # type: ignore[arg-type]
+        if t % 2:
+            lab = TeacherLabel(lab.mean, lab.covariance, np.full_like(lab.precision, np.nan), lab.replanned, True)
+        return lab
+
+    monkeypatch.setattr(teacher, "label", every_other_label_broken)
+    model.learn(1)
+    assert model.labels is not None
+    # 15 steps of one episode (the pendulum stays up under the teacher), 7 broken labels.
+    assert model.rejected_labels == 7
+    assert len(model.labels) == 8
+    assert np.all(np.isfinite(model.labels.precision))
+    assert np.all(np.isfinite(model.policy.get_numpy()))
+
+
+def test_save_load_resumes_bit_for_bit(tmp_path: object) -> None:
+    path = f"{tmp_path}/mpcgps.zip"
+    model = small_model()
+    model.learn(10**6, callback=StopTrainingOnIterations(1))
+    model.save(path)
+    model.learn(10**6, reset_num_timesteps=False, callback=StopTrainingOnIterations(3))
+    loaded = MPCGuidedGPS.load(path, env=gym.make(PENDULUM), n_threads=1)
+    assert loaded.iteration == 1 and loaded.initialized
+    loaded.learn(10**6, reset_num_timesteps=False, callback=StopTrainingOnIterations(3))
+    assert loaded.iteration == model.iteration == 3
+    np.testing.assert_array_equal(loaded.policy.get_numpy(), model.policy.get_numpy())
+    assert loaded.labels is not None and model.labels is not None
+    np.testing.assert_array_equal(loaded.labels.mean, model.labels.mean)
+    assert loaded.lam == model.lam and loaded.num_timesteps == model.num_timesteps
+    # A model loaded without an env predicts.
+    bare = MPCGuidedGPS.load(path)
+    obs = np.zeros(4)
+    np.testing.assert_array_equal(
+        bare.predict(obs, deterministic=True)[0], MPCGuidedGPS.load(path).predict(obs, deterministic=True)[0]
+    )
+
+
+# ---------------------------------------------------------------------------------------------- behaviour
+@pytest.mark.slow
+def test_policy_balances_the_pendulum_from_held_out_starts() -> None:
+    """DAgger on the replanning teacher's labels: the policy alone balances for 1000 steps from 10 held-out
+    reset seeds (a policy that has not learned falls within about 50 steps)."""
+    settings = TeacherSettings(horizon=20, iterations_per_replan=2, replan_every=1, initial_iterations=10)
+    model = small_model(
+        teacher_settings=settings,
+        n_conditions=2,
+        horizon=100,
+        policy_kwargs={"net_arch": [32, 32]},
+        policy_fit_iterations=50,
+    )
+    untrained = evaluate_policy_episodes(
+        lambda o: model.predict(o, deterministic=True)[0], PENDULUM, list(range(1000, 1010)), max_steps=1000
+    )
+    model.learn(10**6, callback=StopTrainingOnIterations(2))
+    episodes = evaluate_policy_episodes(
+        lambda o: model.predict(o, deterministic=True)[0], PENDULUM, list(range(1000, 1010)), max_steps=1000
+    )
+    assert max(ep.length for ep in untrained) < 200
+    assert sum(ep.length == 1000 for ep in episodes) >= 9, [ep.length for ep in episodes]
+
+
+def test_keep_best_policy_restores_the_best_evaluated_policy() -> None:
+    from sb3_gps.callbacks import KeepBestPolicy
+
+    model = small_model(horizon=10)
+    keep = KeepBestPolicy(PENDULUM, seeds=[2000, 2001], max_steps=40)
+    model.learn(10**6, callback=[keep, StopTrainingOnIterations(3)])
+    scores = [score for _, score in keep.evaluations]
+    assert len(scores) == 4  # the initialization and three iterations
+    assert keep.best_return == max(scores)
+    assert keep.best_iteration == keep.evaluations[int(np.argmax(scores))][0]
+    again = evaluate_policy_episodes(
+        lambda o: model.predict(o, deterministic=True)[0], PENDULUM, [2000, 2001], max_steps=40
+    )
+    assert np.mean([ep.total_reward for ep in again]) == keep.best_return
