@@ -8,6 +8,7 @@ from sb3_gps.trajopt.ilqg import ILQG, ILQGIteration, ILQGResult, ILQGSettings, 
 from sb3_gps.trajopt.line_search import LineSearchResult, line_search
 from sb3_gps.trajopt.mpc import MPC, MPCPolicy, MPCResult
 from sb3_gps.trajopt.policy_kl import PolicyKLPenalty, gaussian_kl
+from sb3_gps.trajopt.teacher import ReplanningTeacher, TeacherLabel, TeacherSettings, TeacherTimings
 
 __all__ = [
     "ILQG",
@@ -24,6 +25,10 @@ __all__ = [
     "MPCPolicy",
     "MPCResult",
     "PolicyKLPenalty",
+    "ReplanningTeacher",
+    "TeacherLabel",
+    "TeacherSettings",
+    "TeacherTimings",
     "TrajectoryMarginals",
     "backward_pass",
     "box_qp",
