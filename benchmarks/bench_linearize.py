@@ -2,7 +2,11 @@
 
 1. ``MujocoDynamics.linearize`` at T = 500 divided by the time of the same number of raw physics steps
    (``T * (ndx + nu + 1)`` initial states, ``frame_skip`` steps each) through ``mujoco.rollout`` on the same
-   threads, measured in the same run. Goal: <= 1.10.
+   threads, measured in the same run. Goal: <= 1.10. The same ratio for the short windows of the
+   replanning teacher (``--short-T``, default H = 40, 80, 100 on Hopper-v5 and Walker2d-v5). Goal: <= 1.15.
+   Each ratio is the median over ``--reps`` interleaved pairs (raw, linearize) of the pair's ratio, in wall
+   time and in process CPU time (the CPU-time ratio is the one to trust on a machine shared with other
+   jobs, where wall time also measures the neighbours).
 2. The iterations of one iLQG solve on Walker2d-v5 split into FD / backward pass / line search; mean
    iteration time divided by the time of one FD expansion. Goal: <= 1.5.
 
@@ -63,14 +67,30 @@ def bench_linearize(env_id: str, T: int, reps: int, threads: int) -> dict[str, f
 
     lin()
     raw()  # warm up both
-    t_raw, t_lin = [], []
-    for _ in range(reps):  # interleaved, so machine noise hits both alike
-        t_raw.append(_median_time(raw, 1))
-        t_lin.append(_median_time(lin, 1))
+    wall: list[float] = []
+    cpu: list[float] = []
+    raw_wall: list[float] = []
+    for _ in range(reps):  # interleaved pairs, so machine noise hits both alike
+        w0, c0 = time.perf_counter(), time.process_time()
+        raw()
+        w1, c1 = time.perf_counter(), time.process_time()
+        lin()
+        w2, c2 = time.perf_counter(), time.process_time()
+        wall.append((w2 - w1) / (w1 - w0))
+        cpu.append((c2 - c1) / max(c1 - c0, 1e-9))
+        raw_wall.append(w1 - w0)
     raw_rollout.close()
     dyn.close()
-    r, ln = float(np.median(t_raw)), float(np.median(t_lin))
-    return {"env": env_id, "T": T, "batch": n, "raw_s": r, "linearize_s": ln, "ratio": ln / r}
+    r = float(np.median(raw_wall))
+    return {
+        "env": env_id,
+        "T": T,
+        "batch": n,
+        "raw_s": r,
+        "linearize_s": r * float(np.median(wall)),
+        "ratio": float(np.median(wall)),
+        "cpu_ratio": float(np.median(cpu)),
+    }
 
 
 def bench_ilqg_iteration(
@@ -120,7 +140,10 @@ def main() -> None:
     parser.add_argument("--T", type=int, default=500)
     parser.add_argument("--reps", type=int, default=5)
     parser.add_argument("--threads", type=int, default=os.cpu_count() or 1)
-    parser.add_argument("--envs", nargs="+", default=["Hopper-v5", "Walker2d-v5", "Humanoid-v5"])
+    parser.add_argument("--envs", nargs="*", default=["Hopper-v5", "Walker2d-v5", "Humanoid-v5"])
+    parser.add_argument("--short-T", type=int, nargs="*", default=[40, 80, 100], help="teacher window lengths")
+    parser.add_argument("--short-envs", nargs="+", default=["Hopper-v5", "Walker2d-v5"])
+    parser.add_argument("--short-reps", type=int, default=15)
     parser.add_argument("--skip-ilqg", action="store_true")
     parser.add_argument("--ilqg-iterations", type=int, default=8)
     parser.add_argument("--line-search-batch", type=int, default=4)
@@ -132,13 +155,26 @@ def main() -> None:
     args = parser.parse_args()
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
 
-    results: dict[str, object] = {"threads": args.threads, "linearize": [], "ilqg": None}
-    print(f"threads={args.threads} T={args.T}")
-    print(f"{'env':<14}{'batch':>8}{'raw rollout s':>15}{'linearize s':>13}{'ratio':>8}")
+    results: dict[str, object] = {"threads": args.threads, "linearize": [], "short_windows": [], "ilqg": None}
+    header = f"{'env':<14}{'T':>5}{'batch':>8}{'raw rollout s':>15}{'linearize s':>13}{'ratio':>8}{'cpu ratio':>11}"
+    print(f"threads={args.threads}")
+    print(header)
+
+    def show(row: dict[str, float]) -> None:
+        print(
+            f"{row['env']:<14}{row['T']:>5}{row['batch']:>8}{row['raw_s']:>15.3f}{row['linearize_s']:>13.3f}"
+            f"{row['ratio']:>8.3f}{row['cpu_ratio']:>11.3f}"
+        )
+
     for env_id in args.envs:
         row = bench_linearize(env_id, args.T, args.reps, args.threads)
         results["linearize"].append(row)  # type: ignore[union-attr]
-        print(f"{env_id:<14}{row['batch']:>8}{row['raw_s']:>15.3f}{row['linearize_s']:>13.3f}{row['ratio']:>8.3f}")
+        show(row)
+    for env_id in args.short_envs:
+        for T in args.short_T:
+            row = bench_linearize(env_id, T, args.short_reps, args.threads)
+            results["short_windows"].append(row)  # type: ignore[union-attr]
+            show(row)
     if not args.skip_ilqg:
         results["ilqg"] = []
         # Early iterations (from zero controls) accept a large step in the first candidate batch; near

@@ -509,34 +509,36 @@ class MujocoDynamics:
         P = 1 + npert * len(signs)
         self.simulated_steps += T * P
 
-        # Perturbed states and controls, [T, P, ...]; row 0 is the nominal.
+        # Perturbed full-physics states and controls, written straight into reused [T, P, ...] views of
+        # the rollout's input buffers (row 0 of each step is the nominal): temporaries of this size would
+        # be fresh allocations (page faults) on every call of a short-window planner.
         qpos, qvel, act = self.split(X)
-        Q = np.repeat(qpos[:, None], P, axis=1)
-        V = np.repeat(qvel[:, None], P, axis=1)
-        Aa = np.repeat(act[:, None], P, axis=1)
-        C = np.repeat(U[:, None], P, axis=1)
-        eye_v = np.eye(nv) * eps
-        for s_i, s in enumerate(signs):
-            base = 1 + s_i * npert
-            Q[:, base : base + nv] = self.layout.integrate(qpos[:, None], s * eye_v[None])
-            V[:, base + nv : base + 2 * nv] += s * eps * np.eye(nv)[None]
-            if na:
-                Aa[:, base + 2 * nv : base + ndx] += s * eps * np.eye(na)[None]
-            C[:, base + ndx : base + npert] += s * eps * np.eye(nu)[None]
-
         init = self._buffer((0, 0), (T * P, self.nstate))
-        init[:] = self._template_state
-        init[:, self._qpos_at : self._qpos_at + nq] = Q.reshape(-1, nq)
-        init[:, self._qvel_at : self._qvel_at + nv] = V.reshape(-1, nv)
+        S = init.reshape(T, P, self.nstate)
+        S[:] = self._template_state
+        q_at, v_at, a_at = self._qpos_at, self._qvel_at, self._act_at
+        S[:, :, q_at : q_at + nq] = qpos[:, None]
+        S[:, :, v_at : v_at + nv] = qvel[:, None]
         if na:
-            init[:, self._act_at : self._act_at + na] = Aa.reshape(-1, na)
+            S[:, :, a_at : a_at + na] = act[:, None]
         # skip_checks avoids the wrapper's copies but also its tiling, so controls are tiled here.
         controls = self._buffer((2, 0), (T * P, self.frame_skip, nu))
-        controls[:] = C.reshape(T * P, 1, nu)
+        C = controls.reshape(T, P, self.frame_skip, nu)
+        C[:] = U[:, None, None, :]
+        eye_v = np.eye(nv) * eps
+        rows_v, rows_a, rows_u = np.arange(nv), np.arange(na), np.arange(nu)
+        for s_i, s in enumerate(signs):
+            base = 1 + s_i * npert
+            S[:, base : base + nv, q_at : q_at + nq] = self.layout.integrate(qpos[:, None], s * eye_v[None])
+            S[:, base + nv + rows_v, v_at + rows_v] += s * eps
+            if na:
+                S[:, base + 2 * nv + rows_a, a_at + rows_a] += s * eps
+            C[:, base + ndx + rows_u, :, rows_u] += s * eps
         out = self._buffer((1, 0), (T * P, self.frame_skip, self.nstate))
         w = None
         if warmstart is not None:
-            w = np.ascontiguousarray(np.repeat(np.asarray(warmstart, np.float64)[:T], P, axis=0))
+            w = self._buffer((3, 0), (T * P, nv))
+            w.reshape(T, P, nv)[:] = np.asarray(warmstart, np.float64)[:T, None]
         if len(self._model_list) != T * P:
             # The unchecked rollout path takes one model reference per batch entry.
             self._model_list = [self.model] * (T * P)
