@@ -11,6 +11,11 @@ and, under ``"benchmark"``, the evaluation every method of the benchmark CLI get
 (:func:`sb3_gps.bench.evaluation.evaluate_predictor`: stock return over 1000 steps, GPS cost over 500, fall
 rate, velocity, on the same held-out seeds).
 
+The policy evaluated is the best one of the run by held-out return on reset seeds 2000-2004 (disjoint from
+the training conditions and the evaluation seeds; :class:`~sb3_gps.callbacks.KeepBestPolicy`): a GPS
+iteration can make the policy worse, so the last iteration's policy is a lottery. ``--last-policy``
+evaluates the last iteration's instead; ``evaluation.json`` records which iteration was kept.
+
 Also the policy's cost against the guiding distributions' (the thesis' "within 20 %" comparison): the task
 cost of deterministic policy rollouts from the training conditions, and of the trajectory distributions'
 mean trajectories, both over the training horizon.
@@ -35,7 +40,7 @@ def main() -> None:
     from sb3_gps.algos import ISGPS, ConstrainedGPS, VariationalGPS
     from sb3_gps.bench.config import EvalSettings
     from sb3_gps.bench.evaluation import evaluate_predictor, model_predictor
-    from sb3_gps.callbacks import StopTrainingOnIterations
+    from sb3_gps.callbacks import KeepBestPolicy, StopTrainingOnIterations
     from sb3_gps.evaluation import evaluate_policy_episodes, mean_forward_velocity
 
     algos = {"cgps": ConstrainedGPS, "isgps": ISGPS, "vgps": VariationalGPS}
@@ -78,6 +83,11 @@ def main() -> None:
     p.add_argument("--alpha-final", type=float, default=None, help="vgps: alpha_K (default: the class')")
     p.add_argument("--fit-iterations", type=int, default=None, help="L-BFGS iterations per policy fit (default 100)")
     p.add_argument("--hidden", type=int, nargs="+", default=None, help="policy hidden layer sizes (default: 50)")
+    p.add_argument(
+        "--last-policy",
+        action="store_true",
+        help="evaluate the last iteration's policy, not the best one by held-out return on seeds 2000-2004",
+    )
     args = p.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
     out = args.out or Path("runs/gps") / f"{args.algo}_{args.env}"
@@ -108,7 +118,8 @@ def main() -> None:
     )
     # A generous step budget; the callback stops at the iteration count (ISGPS's resampling draws extra steps).
     budget = model.initial_steps + 2 * args.iterations * model.steps_per_iteration
-    model.learn(budget, callback=StopTrainingOnIterations(args.iterations), tb_log_name=args.algo)
+    keep = KeepBestPolicy(args.env, seeds=range(2000, 2005), restore_at_end=not args.last_policy)
+    model.learn(budget, callback=[keep, StopTrainingOnIterations(args.iterations)], tb_log_name=args.algo)
     train_s = time.perf_counter() - start
     model.save(out / "model")
     dyn = model.dynamics
@@ -130,6 +141,9 @@ def main() -> None:
         "env": args.env,
         "algo": args.algo,
         "iterations": model.iteration,
+        "policy_kept": "last" if args.last_policy else "best",
+        "best_iteration": keep.best_iteration,
+        "selection_returns": keep.evaluations,
         "train_seconds": train_s,
         "num_timesteps": model.num_timesteps,
         "sim_steps": dyn.simulated_steps,
