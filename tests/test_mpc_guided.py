@@ -81,20 +81,31 @@ def test_bad_input_is_named() -> None:
         small_model(exploration_std=-0.1)
     with pytest.raises(ValueError, match="lambda"):
         small_model(lambda_init=2.0, lambda_max=1.0)
+    with pytest.raises(ValueError, match="kl_target"):
+        small_model(kl_target=0.0)
 
 
 # ---------------------------------------------------------------------------------------------- the iteration
 def test_fit_covariance_and_dual_step_follow_their_closed_forms(monkeypatch: pytest.MonkeyPatch) -> None:
-    model = small_model(lambda_init=0.2, dual_step_size=0.1, kl_target=0.5, lambda_max=1.0)
+    model = small_model(lambda_init=0.6, dual_step_size=1.0, kl_target=0.5, lambda_max=1.0)
     model.learn(1)  # initialization only: one pure-teacher episode, the first fit
     assert model.labels is not None
     P = model.labels.precision
     # sigma_j^2 = N / sum_n (P_n)_jj minimizes sum_n tr(Sigma P_n) - log|Sigma| over diagonal Sigma.
     np.testing.assert_allclose(model.policy.action_std() ** 2, 1.0 / np.mean(P[:, np.arange(1), np.arange(1)], axis=0))
     lam_before = model.lam
-    monkeypatch.setattr(model, "_policy_kl", lambda episodes: 3.0)
-    model.learn(1, reset_num_timesteps=False, callback=StopTrainingOnIterations(1))
-    assert model.lam == pytest.approx(min(lam_before + 0.1 * (3.0 - 0.5), 1.0))
+    kl = iter([3.0, 0.05, 500.0])
+    monkeypatch.setattr(model, "_policy_kl", lambda episodes: next(kl))
+    expected = []
+    for k in (3.0, 0.05, 500.0):  # log2 lambda moves by clip(log10(KL / 0.5), -1, 1)
+        lam_before = min(lam_before * 2.0 ** float(np.clip(np.log10(k / 0.5), -1, 1)), 1.0)
+        expected.append(lam_before)
+    seen = []
+    for _ in range(3):
+        model.learn(1, reset_num_timesteps=False, callback=StopTrainingOnIterations(model.iteration + 1))
+        seen.append(model.lam)
+    np.testing.assert_allclose(seen, expected)
+    assert expected == [1.0, 0.5, 1.0]  # capped, halved, capped
 
 
 def test_non_finite_teacher_labels_never_reach_the_fit(monkeypatch: pytest.MonkeyPatch) -> None:

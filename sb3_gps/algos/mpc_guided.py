@@ -22,16 +22,19 @@ Each iteration ``k``:
    ``min sum_n (mu_n - mu_theta(o_n))^T Sigma_n^{-1} (mu_n - mu_theta(o_n))``, and its state-independent diagonal
    covariance by the closed form ``sigma_j^2 = N / sum_n (Sigma_n^{-1})_jj`` (the minimizer of the KL terms).
 4. ``lambda`` follows dual ascent on the mean KL(pi || teacher) at the iteration's visited states (eq. 5.8),
-   ``lambda <- clip(lambda + eta (KL - kl_target), 0, lambda_max)``, so the teacher stays where the policy can
-   follow it.
+   in ``log lambda`` with a bounded step: ``log2 lambda += eta * clip(log10(KL / kl_target), -1, 1)``, within
+   ``[lambda_min, lambda_max]``, so the teacher stays where the policy can follow it.
 
 Departures from the thesis, each for a stated reason:
 
 * The guiding distributions are the replanning teacher's, not fixed ones (see above; the project's decision on
   Hopper/Walker2d).
 * One scalar ``lambda`` rather than one per time step: a receding-horizon teacher has no fixed time index.
-  ``kl_target = 0`` gives eq. 5.8's pure ascent (capped at ``lambda_max``); a positive target lets ``lambda``
-  fall again once the policy follows.
+* The dual step is taken on ``log lambda``, bounded to a factor of ``2 ** eta`` per iteration, towards a KL
+  target, rather than eq. 5.8's additive ``lambda + eta KL``: the KL of a barely trained policy against the
+  teacher's narrow Gaussians is 10^3-10^4 nats (measured on Hopper-v5), so the additive step saturates
+  ``lambda`` at once and drags the teacher onto an untrained policy; and with a target ``lambda`` can fall
+  again once the policy follows.
 * The first iteration (the initialization) is pure teacher (``beta = 1``), as DAgger's; its labels also
   standardize the policy's inputs.
 """
@@ -131,10 +134,13 @@ class MPCGuidedGPS(GuidedPolicySearch):
     :param mixing: DAgger's schedule of the teacher's probability ``beta_k``.
     :param exploration_std: std of the Gaussian noise added to every executed action, as a fraction of half
         the control range (default 0.05; the teacher's robustness is measured with the same noise).
-    :param lambda_init: initial weight of ``-log pi`` in the teacher's cost (default 0).
-    :param dual_step_size: ``eta`` of the dual ascent (default 0.1).
-    :param kl_target: the KL(pi || teacher) the dual ascent aims at, in nats (default 0.5; 0 is eq. 5.8).
-    :param lambda_max: cap of ``lambda`` (default 1: the policy term never outweighs the cost's curvature).
+    :param lambda_init: initial weight of ``-log pi`` in the teacher's cost (default 1e-3: the first mixed
+        iteration's teacher is nearly the plain one).
+    :param dual_step_size: ``eta``: the largest change of ``log2 lambda`` per iteration (default 1: at most a
+        doubling or a halving).
+    :param kl_target: the mean KL(pi || teacher) per visited state the dual ascent aims at, in nats (default 2).
+    :param lambda_min: floor of ``lambda`` (default 1e-4).
+    :param lambda_max: cap of ``lambda`` (default 1: ``-log pi`` never weighs more than ``cost / temperature``).
     :param max_labels: capacity of the aggregated data; the oldest labels are dropped beyond it (default
         200 000).
     :param kwargs: the shared settings of :class:`~sb3_gps.algos.base.GuidedPolicySearch` (``temperature``,
@@ -155,9 +161,10 @@ class MPCGuidedGPS(GuidedPolicySearch):
         resample_conditions: bool = True,
         mixing: MixingSchedule | None = None,
         exploration_std: float = 0.05,
-        lambda_init: float = 0.0,
-        dual_step_size: float = 0.1,
-        kl_target: float = 0.5,
+        lambda_init: float = 1e-3,
+        dual_step_size: float = 1.0,
+        kl_target: float = 2.0,
+        lambda_min: float = 1e-4,
         lambda_max: float = 1.0,
         max_labels: int = 200_000,
         **kwargs: Any,
@@ -167,10 +174,10 @@ class MPCGuidedGPS(GuidedPolicySearch):
                 raise ValueError(f"MPCGuidedGPS plans from the env's reset states; {name} is not supported")
         if exploration_std < 0.0 or not np.isfinite(exploration_std):
             raise ValueError(f"exploration_std must be finite and >= 0, got {exploration_std}")
-        if not (0.0 <= lambda_init <= lambda_max) or dual_step_size < 0.0 or kl_target < 0.0:
+        if not (0.0 < lambda_min <= lambda_init <= lambda_max) or dual_step_size < 0.0 or not kl_target > 0.0:
             raise ValueError(
-                "need 0 <= lambda_init <= lambda_max, dual_step_size >= 0 and kl_target >= 0; got "
-                f"{lambda_init}, {lambda_max}, {dual_step_size}, {kl_target}"
+                "need 0 < lambda_min <= lambda_init <= lambda_max, dual_step_size >= 0 and kl_target > 0; got "
+                f"{lambda_min}, {lambda_init}, {lambda_max}, {dual_step_size}, {kl_target}"
             )
         if max_labels < 1:
             raise ValueError(f"max_labels must be >= 1, got {max_labels}")
@@ -181,6 +188,7 @@ class MPCGuidedGPS(GuidedPolicySearch):
         self.lam = float(lambda_init)
         self.dual_step_size = float(dual_step_size)
         self.kl_target = float(kl_target)
+        self.lambda_min = float(lambda_min)
         self.lambda_max = float(lambda_max)
         self.max_labels = int(max_labels)
         self.labels: LabelBuffer | None = None
@@ -202,12 +210,16 @@ class MPCGuidedGPS(GuidedPolicySearch):
         return TeacherSettings(ilqg_settings=self.ilqg_settings)
 
     def teacher(self) -> ReplanningTeacher:
-        """The replanning teacher on ``cost / temperature`` (rebuilt when the temperature changes)."""
+        """The replanning teacher at this model's temperature (rebuilt when the temperature changes).
+
+        It plans the unscaled cost, so that its iLQG behaves exactly as the teacher benchmark's (iLQG's
+        regularization is not scale-free), and returns covariances ``temperature * Q_uu^{-1}``; the policy
+        term is scaled by the temperature instead (:meth:`_policy_penalty`), which gives the same labels as
+        planning ``cost / temperature - lambda log pi``.
+        """
         if self._teacher is None or self._teacher_temperature != self.temperature:
-            # The teacher's soft-optimal covariance is Q_uu^-1 of the cost it plans, so the temperature is
-            # applied by scaling the cost and the teacher's own temperature stays 1.
-            settings = dataclasses.replace(self._settings(), temperature=1.0)
-            self._teacher = ReplanningTeacher(self._dyn(), self._scaled_cost(), settings)
+            settings = dataclasses.replace(self._settings(), temperature=self.temperature)
+            self._teacher = ReplanningTeacher(self._dyn(), self._cost(), settings)
             self._teacher_temperature = self.temperature
         return self._teacher
 
@@ -217,16 +229,14 @@ class MPCGuidedGPS(GuidedPolicySearch):
         first = self.condition_seed + (iteration * n if self.resample_conditions else 0)
         return list(range(first, first + n))
 
-    def _policy_penalty(self) -> PolicyKLPenalty | None:
-        """``lambda / 2 |u - mu_theta(x)|^2_{Sigma_pi^-1}`` over the teacher's window: ``-lambda log pi`` up to a
-        constant; ``None`` while ``lambda = 0``."""
-        if self.lam <= 0.0:
-            return None
+    def _policy_penalty(self) -> PolicyKLPenalty:
+        """``temperature * lambda / 2 |u - mu_theta(x)|^2_{Sigma_pi^-1}`` over the teacher's window: ``-lambda log pi``
+        up to a constant, in the units of the unscaled cost the teacher plans."""
         H = self.teacher().settings.horizon
         precision = np.linalg.inv(self.policy.action_covariance())
         mean_fn, jac_fn = self._policy_fns()
         return PolicyKLPenalty(
-            np.full(H, self.lam),
+            np.full(H, self.lam * self.temperature),
             np.broadcast_to(precision, (H,) + precision.shape),
             mean_fn,
             jac_fn,
@@ -331,6 +341,13 @@ class MPCGuidedGPS(GuidedPolicySearch):
         mu_pi = self.policy.mean_numpy(obs)
         return float(np.mean(gaussian_kl(mu_pi, self.policy.action_covariance(), mean, cov)))
 
+    def _dual_step(self, lam: float, kl: float) -> float:
+        """Dual ascent on ``log lambda`` with a bounded step: ``log2 lambda += eta * clip(log10(KL / kl_target),
+        -1, 1)``, within ``[lambda_min, lambda_max]`` (see the module docstring)."""
+        ratio = max(kl, 1e-12) / self.kl_target
+        step = self.dual_step_size * float(np.clip(np.log10(ratio), -1.0, 1.0))
+        return float(np.clip(lam * 2.0**step, self.lambda_min, self.lambda_max))
+
     def _calibrate(self) -> None:
         """With ``temperature=None``: the temperature at which the teacher's first plan from the first
         condition has a median action std of ``initial_action_std`` of half the control range."""
@@ -383,7 +400,7 @@ class MPCGuidedGPS(GuidedPolicySearch):
         fit = self._fit_policy()
         times.policy_fit = time.perf_counter() - t0
         kl = self._policy_kl(episodes)
-        self.lam = float(np.clip(self.lam + self.dual_step_size * (kl - self.kl_target), 0.0, self.lambda_max))
+        self.lam = self._dual_step(self.lam, kl)
         self.episodes_total += len(episodes)
         t0 = time.perf_counter()
         policy_episodes = [self._run_episode(seed, 0.0, label=False) for seed in self._seeds(k)]
