@@ -13,6 +13,25 @@ from sb3_gps._registration import ENV_ENTRY_POINTS, register_envs  # noqa: E402
 
 register_envs()
 
-from sb3_gps.algos import ISGPS, ConstrainedGPS, VariationalGPS  # noqa: E402  (after __version__, which it does not need)
+from sb3_gps.algos import (  # noqa: E402  (after __version__, which it does not need)
+    ISGPS,
+    TBDP,
+    ConstrainedGPS,
+    CostWeighted,
+    DAgger,
+    PolicyGradient,
+    VariationalGPS,
+)
 
-__all__ = ["ENV_ENTRY_POINTS", "ISGPS", "ConstrainedGPS", "VariationalGPS", "__version__", "register_envs"]
+__all__ = [
+    "ENV_ENTRY_POINTS",
+    "ISGPS",
+    "TBDP",
+    "ConstrainedGPS",
+    "CostWeighted",
+    "DAgger",
+    "PolicyGradient",
+    "VariationalGPS",
+    "__version__",
+    "register_envs",
+]

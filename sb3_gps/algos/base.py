@@ -359,18 +359,40 @@ class GuidedPolicySearch(BaseAlgorithm):
         :param deterministic: roll out the policy's mean (default) instead of sampling its actions.
         :return: states ``[C, T + 1, nx]`` and actions ``[C, T, nu]``.
         """
-        dyn = self._dyn()
-        pol = PolicyOnStates(self.policy, dyn, self.horizon)
-        noise = None if deterministic else self.rng.standard_normal((len(self.conditions), self.horizon, dyn.nu))
-        X, U = dyn.rollout_feedback(self.conditions.copy(), pol, noise)
-        self._pending_steps += len(self.conditions) * self.horizon
-        return np.asarray(X), np.asarray(U)
+        X, U = self._policy_rollouts(self.conditions.copy(), 1, deterministic=deterministic)
+        return X[:, 0], U[:, 0]
+
+    def _policy_rollouts(self, starts: Array, n: int, deterministic: bool = False) -> tuple[Array, Array]:
+        """``n`` rollouts of the policy (its current parameters) from each row of ``starts [C, nx]``, batched
+        on the true dynamics and counted in ``num_timesteps``; stochastic ones draw their noise from the run's
+        generator.
+
+        :param starts: initial states ``[C, nx]``.
+        :param n: rollouts per initial state.
+        :param deterministic: roll out the mean instead of sampling.
+        :return: states ``[C, n, T + 1, nx]`` and applied actions ``[C, n, T, nu]``.
+        """
+        dyn, T = self._dyn(), self.horizon
+        x0 = np.repeat(np.asarray(starts, dtype=np.float64), n, axis=0)
+        noise = None if deterministic else self.rng.standard_normal((x0.shape[0], T, dyn.nu))
+        X, U = dyn.rollout_feedback(x0, PolicyOnStates(self.policy, dyn, T), noise)
+        self._pending_steps += x0.shape[0] * T
+        C = starts.shape[0]
+        return np.asarray(X).reshape(C, n, T + 1, -1), np.asarray(U).reshape(C, n, T, -1)
 
     def trajectory_costs(self, X: Array, U: Array) -> Array:
         """Total cost of trajectories ``X[..., T + 1, nx], U[..., T, nu]`` under the task cost (NaN -> inf)."""
         with np.errstate(all="ignore"):
             c = np.sum(np.asarray(self._cost().value(X, U), dtype=np.float64), axis=-1)
         return np.where(np.isfinite(c), c, np.inf)
+
+    def step_costs(self, X: Array, U: Array) -> Array:
+        """Per-step task costs ``[..., T]`` of trajectories ``X[..., T + 1, nx], U[..., T, nu]``, the final
+        state's cost added to the last step's (the last action decides it)."""
+        c = np.asarray(self._cost().value(X, U), dtype=np.float64)
+        out = c[..., :-1].copy()
+        out[..., -1] += c[..., -1]
+        return out
 
     def nominal_trajectory_costs(self) -> list[float]:
         """The task cost of each trajectory distribution's nominal trajectory ``(X_ref, U_ref)``, per condition."""

@@ -66,7 +66,6 @@ from stable_baselines3.common.type_aliases import GymEnv
 
 from sb3_gps.algos.base import GuidedPolicySearch, IterationTimes
 from sb3_gps.dynamics.base import Array
-from sb3_gps.policies.feedback import PolicyOnStates
 from sb3_gps.policies.gaussian_mlp import GaussianMlpPolicy
 from sb3_gps.trajopt.controller import LinearGaussianController, StateDiff
 from sb3_gps.trajopt.ilqg import ILQG
@@ -286,12 +285,6 @@ class ISGPS(GuidedPolicySearch):
         return len(self.conditions) * (self.n_samples + self.policy_rollouts) * self.horizon
 
     # ------------------------------------------------------------------ sample bookkeeping
-    def _step_costs(self, X: Array, U: Array) -> Array:
-        c = np.asarray(self._cost().value(X, U), dtype=np.float64)
-        out = c[..., :-1].copy()
-        out[..., -1] += c[..., -1]
-        return out
-
     def _log_p(self, sampler: Sampler, X: Array, U: Array, obs: Array) -> Array:
         """Per-step action log-densities ``[N, T]`` of samples under one sampler."""
         return sampler.step_log_probs(X, U, obs, self.policy)
@@ -299,7 +292,7 @@ class ISGPS(GuidedPolicySearch):
     def _add_samples(self, c: int, sampler: Sampler, X: Array, U: Array, guiding: bool) -> int:
         """Add trajectories drawn from ``sampler`` to condition ``c``'s set; non-finite ones are dropped."""
         ok = np.all(np.isfinite(X), axis=(1, 2)) & np.all(np.isfinite(U), axis=(1, 2))
-        cost = self._step_costs(X[ok], U[ok]) if ok.any() else np.zeros((0, self.horizon))
+        cost = self.step_costs(X[ok], U[ok]) if ok.any() else np.zeros((0, self.horizon))
         ok_idx = np.flatnonzero(ok)
         finite_cost = np.all(np.isfinite(cost), axis=1)
         keep = ok_idx[finite_cost]
@@ -470,14 +463,8 @@ class ISGPS(GuidedPolicySearch):
     # ------------------------------------------------------------------ rollouts
     def _rollouts(self, theta: Array, starts: Array, n: int) -> tuple[Array, Array]:
         """``n`` stochastic rollouts of ``pi_theta`` from each row of ``starts`` ``[C, nx]``: ``[C, n, ...]``."""
-        dyn, T = self._dyn(), self.horizon
-        pol = self.policy
-        x0 = np.repeat(starts, n, axis=0)
-        noise = self.rng.standard_normal((x0.shape[0], T, dyn.nu))
-        X, U = _with_parameters(pol, theta, lambda: dyn.rollout_feedback(x0, PolicyOnStates(pol, dyn, T), noise))
-        self._pending_steps += x0.shape[0] * T
-        C = starts.shape[0]
-        return np.asarray(X).reshape(C, n, T + 1, -1), np.asarray(U).reshape(C, n, T, -1)
+        rollouts: tuple[Array, Array] = _with_parameters(self.policy, theta, lambda: self._policy_rollouts(starts, n))
+        return rollouts
 
     def _restart_states(self) -> Array:
         """Per condition, one state along a random guiding sample at a random time (restart ablation)."""
