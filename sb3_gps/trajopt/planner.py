@@ -134,7 +134,7 @@ class TrajectoryPlanner:
         :param ilqg_settings: the iLQG constants of both stages (see :class:`TrajectoryPlanner`).
         """
         cost = LocomotionCost.for_env(env_id) if cost is None else cost
-        if env_id.startswith("Swimmer"):
+        if "Swimmer" in env_id:  # the stock id and sb3_gps/ThesisSwimmer-v0
             planner = cls(dynamics, cost, refine_iterations=100, temperature=temperature, ilqg_settings=ilqg_settings)
             H = planner.mpc.horizon
             t = np.arange(H)[:, None] * float(getattr(dynamics, "dt", 0.04))

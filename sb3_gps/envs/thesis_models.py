@@ -1,0 +1,192 @@
+"""The thesis' simulated models (§5.5): the stock planar MuJoCo envs with smoothed contacts, the thesis'
+time steps, a 500-step horizon and noisy motors.
+
+Thesis §5.5: "Each task was simulated with the MuJoCo simulator, using systems of rigid links with noisy
+motors at the joints"; Swimmer "simulation step is 0.05s", Hopper "a lower time step of 0.02s was used to
+handle contacts", Walker "the time step is 0.01s"; the tasks have "a horizon of 500 time steps" and "motor
+noise (up to 10% of the average torque on each joint)"; §6.1: "MuJoCo was used with smoothed contact
+dynamics to enable continuous trajectory optimization". The variants registered by ``import sb3_gps``:
+
+* ``sb3_gps/ThesisSwimmer-v0``: 0.05 s (0.01 s physics x 5; stock 0.04 s); no ground contact to smooth.
+* ``sb3_gps/ThesisHopper-v0``: 0.02 s (0.002 s x 10; stock 0.008 s); contacts ``solref = (0.04, 1)``,
+  ``solimp = (0.7, 0.9, 0.02, 0.5, 2)`` (stock ``(0.02, 1)``, ``(0.8, 0.8, 0.01, 0.5, 2)``).
+* ``sb3_gps/ThesisWalker2d-v0``: 0.01 s (0.002 s x 5; stock 0.008 s); the same contacts (stock
+  ``(0.02, 1)``, ``(0.9, 0.95, 0.001, 0.5, 2)``).
+
+The thesis gives no contact parameters; ours double the stock contact time constant (softer, slower
+penetration recovery) and widen the impedance's transition zone, which is what smoothing means in MuJoCo's
+soft-contact model. The physics step stays at the stock 0.002 s (0.01 s for Swimmer) and ``frame_skip``
+makes the thesis' control step, so the integration is as stable as the stock envs'.
+
+Motor noise: every ``env.step`` adds Gaussian noise of standard deviation ``motor_noise * average_control``
+(per actuator, control units; the torque is ``gear * control``) to the commanded action, drawn from the
+env's generator (seeded by ``reset(seed=...)``). The thesis does not give the average torque of its gaits;
+``average_control`` defaults to half the control range, which with ``motor_noise = 0.1`` is noise of 5 % of
+the range; pass the average ``|u|`` of a planned gait to match the thesis' definition. The noise acts in
+``env.step`` only: :class:`~sb3_gps.dynamics.mujoco.MujocoDynamics` (the GPS classes' simulator) steps the
+model without it. ``last_motor_noise`` holds the last step's noise.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import mujoco
+import numpy as np
+from gymnasium.envs.mujoco.hopper_v5 import HopperEnv
+from gymnasium.envs.mujoco.swimmer_v5 import SwimmerEnv
+from gymnasium.envs.mujoco.walker2d_v5 import Walker2dEnv
+from numpy.typing import NDArray
+
+THESIS_HORIZON = 500
+"""The thesis' trajectory length (episodes of the registered variants are truncated there)."""
+
+
+@dataclass(frozen=True)
+class ContactSmoothing:
+    """MuJoCo contact softness set on every geom (``geom_solref``, ``geom_solimp``).
+
+    :param solref: ``(time constant, damping ratio)``.
+    :param solimp: ``(d0, d_width, width, midpoint, power)`` of the impedance.
+    """
+
+    solref: tuple[float, float]
+    solimp: tuple[float, float, float, float, float]
+
+    def apply(self, model: mujoco.MjModel) -> None:
+        """Set the parameters on every geom of ``model`` (in place).
+
+        :param model: the model.
+        """
+        model.geom_solref[:] = np.asarray(self.solref)
+        model.geom_solimp[:] = np.asarray(self.solimp)
+
+
+SMOOTH_CONTACTS = ContactSmoothing(solref=(0.04, 1.0), solimp=(0.7, 0.9, 0.02, 0.5, 2.0))
+"""The smoothed contacts of the Hopper and Walker variants (module docstring)."""
+
+
+class MotorNoise:
+    """Gaussian noise on the commanded action of every ``env.step`` (module docstring).
+
+    :param motor_noise: noise standard deviation as a fraction of ``average_control`` (0 turns it off).
+    :param average_control: the average ``|u|`` of each actuator (control units), a scalar or ``[nu]``.
+    :param nu: number of actuators.
+    :raises ValueError: for a negative fraction or non-positive average.
+    """
+
+    def __init__(self, motor_noise: float, average_control: float | Sequence[float], nu: int) -> None:
+        avg = np.broadcast_to(np.asarray(average_control, dtype=np.float64), (nu,)).copy()
+        if not motor_noise >= 0.0 or not np.all(avg > 0.0):
+            raise ValueError(f"need motor_noise >= 0 and average_control > 0, got {motor_noise} and {average_control}")
+        self.std: NDArray[np.float64] = float(motor_noise) * avg
+
+    def draw(self, rng: np.random.Generator) -> NDArray[np.float64]:
+        """One step's noise ``[nu]`` (zeros, without drawing, when the noise is off).
+
+        :param rng: the env's generator.
+        """
+        if not np.any(self.std > 0.0):
+            return np.zeros_like(self.std)
+        return np.asarray(self.std * rng.standard_normal(self.std.shape))
+
+
+class _ThesisModel:
+    """What the three variants add to their stock env: contacts, noisy motors (``do_simulation``)."""
+
+    model: mujoco.MjModel
+    np_random: np.random.Generator
+    motor: MotorNoise
+    last_motor_noise: NDArray[np.float64]
+
+    def _setup_thesis(self, contacts: ContactSmoothing | None, motor_noise: float, average_control: Any) -> None:
+        if contacts is not None:
+            contacts.apply(self.model)
+        nu = int(self.model.nu)
+        if average_control is None:
+            lo, hi = self.model.actuator_ctrlrange[:, 0], self.model.actuator_ctrlrange[:, 1]
+            average_control = 0.5 * (hi - lo) / 2.0
+        self.motor = MotorNoise(motor_noise, average_control, nu)
+        self.last_motor_noise = np.zeros(nu)
+
+    def _noisy(self, ctrl: Any) -> NDArray[np.float64]:
+        self.last_motor_noise = self.motor.draw(self.np_random)
+        return np.asarray(ctrl, dtype=np.float64) + self.last_motor_noise
+
+
+class ThesisSwimmerEnv(_ThesisModel, SwimmerEnv):
+    """Swimmer-v5 at the thesis' 0.05 s step with noisy motors (module docstring).
+
+    :param motor_noise: noise std as a fraction of ``average_control`` (default 0.1).
+    :param average_control: average ``|u|`` per actuator; ``None`` means half the control range.
+    :param frame_skip: physics steps per control step (default 5: 0.05 s).
+    :param kwargs: ``SwimmerEnv``'s other arguments.
+    """
+
+    def __init__(
+        self,
+        motor_noise: float = 0.1,
+        average_control: float | Sequence[float] | None = None,
+        frame_skip: int = 5,
+        **kwargs: Any,
+    ) -> None:
+        SwimmerEnv.__init__(self, frame_skip=frame_skip, **kwargs)
+        self._setup_thesis(None, motor_noise, average_control)
+
+    def do_simulation(self, ctrl: Any, n_frames: int) -> None:
+        """The stock simulation of the commanded action plus this step's motor noise."""
+        SwimmerEnv.do_simulation(self, self._noisy(ctrl), n_frames)
+
+
+class ThesisHopperEnv(_ThesisModel, HopperEnv):
+    """Hopper-v5 at the thesis' 0.02 s step, smoothed contacts, noisy motors (module docstring).
+
+    :param motor_noise: noise std as a fraction of ``average_control`` (default 0.1).
+    :param average_control: average ``|u|`` per actuator; ``None`` means half the control range.
+    :param contacts: the contact softness (default :data:`SMOOTH_CONTACTS`; ``None`` keeps the stock one).
+    :param frame_skip: physics steps per control step (default 10: 0.02 s).
+    :param kwargs: ``HopperEnv``'s other arguments.
+    """
+
+    def __init__(
+        self,
+        motor_noise: float = 0.1,
+        average_control: float | Sequence[float] | None = None,
+        contacts: ContactSmoothing | None = SMOOTH_CONTACTS,
+        frame_skip: int = 10,
+        **kwargs: Any,
+    ) -> None:
+        HopperEnv.__init__(self, frame_skip=frame_skip, **kwargs)
+        self._setup_thesis(contacts, motor_noise, average_control)
+
+    def do_simulation(self, ctrl: Any, n_frames: int) -> None:
+        """The stock simulation of the commanded action plus this step's motor noise."""
+        HopperEnv.do_simulation(self, self._noisy(ctrl), n_frames)
+
+
+class ThesisWalker2dEnv(_ThesisModel, Walker2dEnv):
+    """Walker2d-v5 at the thesis' 0.01 s step, smoothed contacts, noisy motors (module docstring).
+
+    :param motor_noise: noise std as a fraction of ``average_control`` (default 0.1).
+    :param average_control: average ``|u|`` per actuator; ``None`` means half the control range.
+    :param contacts: the contact softness (default :data:`SMOOTH_CONTACTS`; ``None`` keeps the stock one).
+    :param frame_skip: physics steps per control step (default 5: 0.01 s).
+    :param kwargs: ``Walker2dEnv``'s other arguments.
+    """
+
+    def __init__(
+        self,
+        motor_noise: float = 0.1,
+        average_control: float | Sequence[float] | None = None,
+        contacts: ContactSmoothing | None = SMOOTH_CONTACTS,
+        frame_skip: int = 5,
+        **kwargs: Any,
+    ) -> None:
+        Walker2dEnv.__init__(self, frame_skip=frame_skip, **kwargs)
+        self._setup_thesis(contacts, motor_noise, average_control)
+
+    def do_simulation(self, ctrl: Any, n_frames: int) -> None:
+        """The stock simulation of the commanded action plus this step's motor noise."""
+        Walker2dEnv.do_simulation(self, self._noisy(ctrl), n_frames)

@@ -1,0 +1,84 @@
+"""The thesis models (sb3_gps/Thesis*-v0): registered, valid Gymnasium envs with the thesis' time steps,
+T = 500, smoothed contacts, and motor noise of the stated scale applied to the commanded action."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+
+import sb3_gps  # noqa: F401  (registers the ids)
+from sb3_gps.dynamics import MujocoDynamics
+from sb3_gps.envs.thesis_models import SMOOTH_CONTACTS, MotorNoise
+
+MODELS = {
+    "sb3_gps/ThesisSwimmer-v0": ("Swimmer-v5", 0.05, False),
+    "sb3_gps/ThesisHopper-v0": ("Hopper-v5", 0.02, True),
+    "sb3_gps/ThesisWalker2d-v0": ("Walker2d-v5", 0.01, True),
+}
+
+
+@pytest.mark.parametrize("env_id", sorted(MODELS))
+def test_thesis_model_makes_passes_check_env_and_has_the_thesis_step_horizon_and_contacts(env_id):
+    stock_id, dt, smoothed = MODELS[env_id]
+    env = gym.make(env_id)
+    assert env.spec is not None and env.spec.max_episode_steps == 500
+    u = env.unwrapped
+    assert u.dt == pytest.approx(dt, abs=1e-12)
+    stock = gym.make(stock_id).unwrapped
+    assert u.model.opt.timestep == stock.model.opt.timestep  # same integrator step, longer control step
+    assert env.observation_space == stock.observation_space and env.action_space == stock.action_space
+    if smoothed:
+        np.testing.assert_array_equal(u.model.geom_solref, np.tile(SMOOTH_CONTACTS.solref, (u.model.ngeom, 1)))
+        np.testing.assert_array_equal(u.model.geom_solimp, np.tile(SMOOTH_CONTACTS.solimp, (u.model.ngeom, 1)))
+        assert not np.array_equal(stock.model.geom_solref, u.model.geom_solref)
+    else:
+        np.testing.assert_array_equal(u.model.geom_solref, stock.model.geom_solref)
+    check_env(gym.make(env_id).unwrapped, skip_render_check=True)
+    # The GPS dynamics of the model see its step and contacts: without noise, a transition is one env.step.
+    quiet = gym.make(env_id, motor_noise=0.0)
+    dyn = MujocoDynamics.from_env(gym.make(env_id, motor_noise=0.0), n_threads=1)
+    assert dyn.dt == pytest.approx(dt, abs=1e-12)
+    quiet.reset(seed=3)
+    x0 = dyn.initial_state(seed=3)
+    a = 0.3 * np.ones(quiet.action_space.shape)
+    quiet.unwrapped.step(a)
+    d = quiet.unwrapped.data
+    np.testing.assert_allclose(dyn.step(x0, a), np.concatenate([d.qpos, d.qvel, d.act]), rtol=1e-9, atol=1e-9)
+
+
+@pytest.mark.parametrize("env_id", sorted(MODELS))
+def test_motor_noise_is_added_to_the_commanded_action(env_id):
+    noisy, quiet = gym.make(env_id, motor_noise=0.1).unwrapped, gym.make(env_id, motor_noise=0.0).unwrapped
+    noisy.reset(seed=5)
+    quiet.reset(seed=5)
+    a = 0.2 * np.ones(noisy.action_space.shape)
+    for _ in range(3):
+        o_noisy = noisy.step(a)[0]
+        eps = noisy.last_motor_noise
+        assert np.all(eps != 0.0)
+        o_quiet = quiet.step(a + eps)[0]  # the same action plus that noise, on the noise-free model
+        np.testing.assert_array_equal(o_noisy, o_quiet)
+    assert np.all(quiet.last_motor_noise == 0.0)
+    # Default scale: 10 % of the average control, half the range (+-1) by default.
+    np.testing.assert_allclose(noisy.motor.std, 0.1 * 0.5)
+
+
+def test_motor_noise_scale_and_seeding():
+    m = MotorNoise(0.1, [0.4, 2.0], 2)
+    np.testing.assert_allclose(m.std, [0.04, 0.2])
+    rng = np.random.default_rng(1)
+    draws = np.stack([m.draw(rng) for _ in range(20000)])
+    np.testing.assert_allclose(draws.std(axis=0), [0.04, 0.2], rtol=0.03)
+    env = gym.make("sb3_gps/ThesisHopper-v0", average_control=[0.2, 0.4, 0.6]).unwrapped
+    np.testing.assert_allclose(env.motor.std, [0.02, 0.04, 0.06])
+    # The noise comes from the env's generator: the same reset seed gives the same noise.
+    noises = []
+    for _ in range(2):
+        env.reset(seed=9)
+        env.step(np.zeros(3))
+        noises.append(env.last_motor_noise.copy())
+    np.testing.assert_array_equal(noises[0], noises[1])
+    with pytest.raises(ValueError, match="motor_noise >= 0"):
+        MotorNoise(-0.1, 1.0, 2)
