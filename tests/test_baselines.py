@@ -305,3 +305,46 @@ def test_bad_inputs_raise_clear_errors():
         DAgger("MlpPolicy", "Swimmer-v5", weight_power=0.0)
     with pytest.raises(RuntimeError, match="learn"):
         TBDP("MlpPolicy", "Swimmer-v5").predict(np.zeros(8))
+
+
+# ---------------------------------------------------------------------- ISGPS' pretraining ablations
+def test_isgps_pretraining_on_the_single_example_or_the_guiding_samples(demos):
+    from sb3_gps import ISGPS
+
+    def make(**kw):
+        return ISGPS(
+            "MlpPolicy",
+            "Hopper-v5",
+            horizon=T_DEMO,
+            demonstrations=demos,
+            n_samples=2,
+            policy_rollouts=2,
+            is_iterations=30,
+            n_threads=1,
+            seed=1,
+            **kw,
+        )
+
+    with pytest.raises(ValueError, match="pretraining"):
+        make(pretraining="everything")
+    none = make(guided=False)
+    assert none.pretraining == "none" and make().pretraining == "guiding"
+    none.learn(none.initial_steps)
+    example = make(guided=False, pretraining="example")
+    example.learn(example.initial_steps)
+    nonguided = make(guided=False, pretraining="guiding")
+    nonguided.learn(nonguided.initial_steps)
+    dyn = example.dynamics
+    obs = np.concatenate([dyn.obs(q.X_ref[:T_DEMO]) for q in example.controllers])
+    U = np.concatenate([q.U_ref for q in example.controllers])
+
+    def err(m):
+        return float(np.mean((m.policy.mean_numpy(obs) - U) ** 2))
+
+    # The example fit matches the example better than no pretraining, and than the noisy guiding samples' fit.
+    assert err(example) < 0.5 * err(none)
+    assert err(example) <= err(nonguided)
+    q_std = np.sqrt(np.mean([np.diagonal(q.cov, axis1=1, axis2=2).mean(axis=0) for q in example.controllers], 0))
+    np.testing.assert_allclose(example.policy.action_std(), q_std, rtol=1e-6)
+    np.testing.assert_array_equal(example.best_theta, example.policy.get_numpy())
+    assert not np.array_equal(nonguided.best_theta, none.best_theta)

@@ -35,7 +35,12 @@ Ablations (used by the benchmark issue): ``regularized=False`` sets ``w_r = 0`` 
 prior work); ``guided=False`` keeps the guiding samples out of the objective (no pretraining; the policy
 starts from its initialization and learns from its own samples only); ``restart_distribution=True``
 replaces the guiding samples by rollouts of the policy started from states along the guiding samples
-(uniformly random times), the restart-distribution baseline.
+(uniformly random times), the restart-distribution baseline. ``pretraining`` says what line 3 fits:
+the guiding samples (``"guiding"``, the default with ``guided=True``), the single initial example, the
+nominal trajectory of each guiding distribution (``"example"``: with ``guided=False`` the thesis' "single
+example" prior method), or nothing (``"none"``, the default with ``guided=False``). The thesis' "non-guided"
+variant, which "does not use the guiding samples during the policy search, but does include them in the
+supervised initialization", is ``guided=False, pretraining="guiding"``.
 
 Departures, each for a stated reason:
 
@@ -56,7 +61,7 @@ import math
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any, ClassVar
+from typing import Any, ClassVar, Literal
 
 import numpy as np
 import torch as th
@@ -203,6 +208,9 @@ class ISGPS(GuidedPolicySearch):
     :param regularized: include the ``-w_r log Z_t`` regularizer (default ``True``; ``False`` is the ablation).
     :param guided: include the guiding samples in the objective and pretrain on them (default ``True``).
     :param restart_distribution: the restart-distribution ablation (module docstring; default ``False``).
+    :param pretraining: what line 3 fits by maximum likelihood: ``"guiding"`` samples, the single
+        ``"example"`` (each guiding distribution's nominal trajectory) or ``"none"``; ``None`` (default)
+        means ``"guiding"`` if ``guided`` else ``"none"``.
     :param is_iterations: L-BFGS iterations per objective optimization (default 100).
     :param initial_action_std: with ``temperature=None``, the temperature is chosen so that the first guiding
         distribution has this median action standard deviation, as a fraction of half the control range
@@ -233,6 +241,7 @@ class ISGPS(GuidedPolicySearch):
         regularized: bool = True,
         guided: bool = True,
         restart_distribution: bool = False,
+        pretraining: Literal["guiding", "example", "none"] | None = None,
         is_iterations: int = 100,
         initial_action_std: float = 0.1,
         temperature: float | None = None,
@@ -266,6 +275,11 @@ class ISGPS(GuidedPolicySearch):
         self.regularized = bool(regularized)
         self.guided = bool(guided)
         self.restart_distribution = bool(restart_distribution)
+        if pretraining not in (None, "guiding", "example", "none"):
+            raise ValueError(f"pretraining must be 'guiding', 'example', 'none' or None, got {pretraining!r}")
+        self.pretraining: Literal["guiding", "example", "none"] = (
+            pretraining if pretraining is not None else ("guiding" if guided else "none")
+        )
         self.is_iterations = int(is_iterations)
         self.failures = 0
         self.sample_sets: list[SampleSet] = []
@@ -493,10 +507,20 @@ class ISGPS(GuidedPolicySearch):
         guiding_X = np.concatenate([s.X[s.guiding] for s in self.sample_sets])
         self._set_input_normalization(guiding_X[:, : self.horizon])
         theta = self.policy.get_numpy()
-        if self.guided:
+        if self.pretraining == "guiding":
             obs = np.concatenate([s.obs[s.guiding].reshape(-1, s.obs.shape[-1]) for s in self.sample_sets])
             U = np.concatenate([s.U[s.guiding].reshape(-1, dyn.nu) for s in self.sample_sets])
             theta = self._max_likelihood(theta, obs, U)  # line 3
+        elif self.pretraining == "example":
+            T = self.horizon
+            obs = np.concatenate([dyn.obs(q.X_ref[:T]) for q in self.controllers])
+            U = np.concatenate([q.U_ref for q in self.controllers])
+            # One noiseless trajectory says nothing about the noise, and its likelihood grows without bound as
+            # the std shrinks: keep the mean's fit and give the policy the guiding distributions' action noise.
+            self.policy.set_from_numpy(self._max_likelihood(theta, obs, U))
+            var = np.mean([np.diagonal(q.cov, axis1=1, axis2=2).mean(axis=0) for q in self.controllers], axis=0)
+            self.policy.set_action_std(np.sqrt(var))
+            theta = self.policy.get_numpy()
         self.best_theta = theta
         self.policy.set_from_numpy(theta)
         self._add_policy_samples(theta)  # line 4
