@@ -75,6 +75,7 @@ def cmd_list() -> int:
             f"  {'':<12} envs: {', '.join(s.envs)}; algos: {', '.join(s.algos)}; seeds: {s.seeds}; "
             f"budget: wall {budget.wall_minutes} min, sim steps {budget.sim_steps}, "
             f"iterations {budget.max_iterations}"
+            + (f"; hidden units swept over {', '.join(map(str, s.hidden_sweep))}" if s.hidden_sweep else "")
         )
     _write("Algorithms:")
     for a in ALGORITHMS.values():

@@ -63,6 +63,13 @@ class EvalSettings:
     :param periodic_every_steps: evaluate when the env steps have grown by this much, or ``None``.
     :param periodic_every_iterations: evaluate when the iterations (GPS iterations, SB3 rollout phases) have
         grown by this much, or ``None``.
+    :param training_start_samples: the thesis' measure beside the held-out seeds: "the average cost of 10
+        samples" of the deterministic policy from the training start (0, the default, skips it). The
+        episodes start from reset seed ``training_start_seed``'s state (the GPS classes' first condition)
+        and differ only by the env's own noise (a thesis model's motor noise), drawn with the reset seeds
+        ``training_start_noise_seed, training_start_noise_seed + 1, ...``.
+    :param training_start_seed: the reset seed of the training start (0, the GPS classes' default).
+    :param training_start_noise_seed: first reset seed of those episodes' noise.
 
     Periodic evaluations happen at the end of a collection phase (``on_rollout_end``: after a GPS iteration,
     after an SB3 rollout), when any of the set criteria is met. Their time is not counted as training time.
@@ -75,8 +82,13 @@ class EvalSettings:
     periodic_every_seconds: float | None = 120.0
     periodic_every_steps: int | None = None
     periodic_every_iterations: int | None = None
+    training_start_samples: int = 0
+    training_start_seed: int = 0
+    training_start_noise_seed: int = 5000
 
     def __post_init__(self) -> None:
+        if self.training_start_samples < 0:
+            raise ValueError(f"training_start_samples must be >= 0, got {self.training_start_samples}")
         if not self.seeds:
             raise ValueError("EvalSettings.seeds is empty")
         if self.cost_horizon > self.max_steps or self.cost_horizon < 1:
@@ -96,16 +108,22 @@ class GPSSettings:
     :param n_conditions: training initial states (reset seeds ``0 .. n_conditions-1``).
     :param horizon: trajectory length ``T``.
     :param n_training_states: ConstrainedGPS/VariationalGPS: training states per step and condition.
-    :param n_samples: ISGPS: guiding samples per condition.
+    :param n_samples: ISGPS and DAgger: guiding samples per condition.
+    :param rollouts: policy samples per condition and iteration: ISGPS' ``policy_rollouts``, the
+        ``n_rollouts`` of PolicyGradient and DAgger.
+    :param cost_weighted_rollouts: CostWeighted's samples per condition and iteration (the thesis: 1000).
     :param hidden: hidden layer sizes of the policy.
     :param policy_fit_iterations: L-BFGS iterations per policy fit.
-    :param initial_action_std: sets the temperature (see :class:`~sb3_gps.algos.base.GuidedPolicySearch`).
+    :param initial_action_std: sets the temperature (see :class:`~sb3_gps.algos.base.GuidedPolicySearch`),
+        and the initial policy noise of the baselines without trajectory distributions.
     """
 
     n_conditions: int = 4
     horizon: int = 500
     n_training_states: int = 5
     n_samples: int = 5
+    rollouts: int = 5
+    cost_weighted_rollouts: int = 1000
     hidden: tuple[int, ...] = (50,)
     policy_fit_iterations: int = 100
     initial_action_std: float = 0.1
@@ -210,6 +228,8 @@ class RunSpec:
     :param progress: show a progress bar over the run's budget (in-process runs).
     :param threads: torch and GPS simulation threads of the run; ``None`` (in-process runs) uses every core,
         the parallel executors set 1.
+    :param variant: a point of the suite's sweep axis (e.g. ``"h5"`` for 5 hidden units), appended to the
+        label; empty for suites without one.
     """
 
     suite: str
@@ -223,11 +243,14 @@ class RunSpec:
     out: Path = Path("runs/bench")
     progress: bool = False
     threads: int | None = None
+    variant: str = ""
 
     @property
     def label(self) -> str:
-        """The algorithm as reported: its name, with ``-gpscost`` when trained on ``-(GPS cost)``."""
-        return f"{self.algo}-gpscost" if self.train_on_gps_cost else self.algo
+        """The algorithm as reported: its name, with ``-gpscost`` when trained on ``-(GPS cost)`` and the
+        sweep point (``-h5``) in a suite with a sweep axis."""
+        label = f"{self.algo}-gpscost" if self.train_on_gps_cost else self.algo
+        return f"{label}-{self.variant}" if self.variant else label
 
     @property
     def key(self) -> str:

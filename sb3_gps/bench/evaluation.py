@@ -12,6 +12,11 @@ policy from the same held-out reset seeds in a fresh stock env, reporting
 * ``velocity``: the mean forward velocity the env reports (``info["x_velocity"]``) over the episode's
   steps before termination.
 
+Beside the held-out seeds, :func:`evaluate_training_start` reports the thesis' own measure (§5.5.1: "the
+average cost of 10 samples", the policy's noise removed) when ``EvalSettings.training_start_samples`` is set:
+episodes from the training start (the state of reset seed ``training_start_seed``, the GPS classes' first
+condition) that differ only by the env's noise, a thesis model's motor noise.
+
 The policy is any ``predict(obs) -> action`` callable: :func:`model_predictor` builds it for an SB3 model
 (observation normalization of a ``VecNormalize`` applied) or a GPS model.
 
@@ -94,19 +99,30 @@ def _state(u: Any) -> Array:
 
 
 def evaluate_episode(
-    predict: Predictor, env: gym.Env[Any, Any], cost: LocomotionCost, seed: int, settings: EvalSettings
+    predict: Predictor,
+    env: gym.Env[Any, Any],
+    cost: LocomotionCost,
+    seed: int,
+    settings: EvalSettings,
+    start_state: Array | None = None,
 ) -> EpisodeResult:
     """One deterministic episode from reset seed ``seed`` (see the module docstring for the quantities).
 
     :param predict: the policy.
     :param env: a made stock MuJoCo env (its unwrapped env is stepped).
     :param cost: the GPS cost of the env.
-    :param seed: reset seed.
+    :param seed: reset seed (of the start state and of the env's generator).
     :param settings: ``max_steps`` and ``cost_horizon``.
+    :param start_state: ``concatenate(qpos, qvel)`` to start from instead of the reset's state (the env's
+        generator is still seeded with ``seed``), or ``None``.
     :return: the episode's result.
     """
     obs, _ = env.reset(seed=seed)
     u: Any = env.unwrapped
+    if start_state is not None:
+        nq = u.model.nq
+        u.set_state(start_state[:nq], start_state[nq : nq + u.model.nv])
+        obs = u._get_obs()
     low, high = env.action_space.low, env.action_space.high  # type: ignore[attr-defined]
     H = settings.cost_horizon
     states, actions = [_state(u)], []
@@ -155,6 +171,15 @@ def evaluate_predictor(
         episodes = tuple(evaluate_episode(predict, env, cost, s, settings) for s in seeds)
     finally:
         env.close()
+    return summarize(episodes)
+
+
+def summarize(episodes: tuple[EpisodeResult, ...]) -> EvalSummary:
+    """The means over episodes.
+
+    :param episodes: the episodes (at least one).
+    :return: their summary.
+    """
     return EvalSummary(
         ret=float(np.mean([e.ret for e in episodes])),
         cost=float(np.mean([e.cost for e in episodes])),
@@ -163,6 +188,32 @@ def evaluate_predictor(
         length=float(np.mean([e.length for e in episodes])),
         episodes=episodes,
     )
+
+
+def evaluate_training_start(predict: Predictor, env_id: str, settings: EvalSettings) -> EvalSummary:
+    """The thesis' measure: ``settings.training_start_samples`` deterministic episodes from the training start.
+
+    :param predict: the policy (deterministic).
+    :param env_id: the env id.
+    :param settings: ``training_start_samples``, ``training_start_seed``, ``training_start_noise_seed``,
+        episode length and cost horizon.
+    :return: the means and the episodes (their ``seed`` is the noise seed).
+    :raises ValueError: if ``training_start_samples`` is 0.
+    """
+    n = settings.training_start_samples
+    if n < 1:
+        raise ValueError("training_start_samples is 0: no training-start evaluation was asked for")
+    env = gym.make(env_id)
+    try:
+        env.reset(seed=settings.training_start_seed)
+        d: Any = env.unwrapped.data  # type: ignore[attr-defined]
+        start = np.concatenate([d.qpos, d.qvel]).astype(np.float64)
+        cost = LocomotionCost.for_env(env_id)
+        seeds = range(settings.training_start_noise_seed, settings.training_start_noise_seed + n)
+        episodes = tuple(evaluate_episode(predict, env, cost, s, settings, start_state=start) for s in seeds)
+    finally:
+        env.close()
+    return summarize(episodes)
 
 
 def model_predictor(model: BaseAlgorithm) -> Predictor:

@@ -17,7 +17,7 @@ from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.vec_env import VecEnv, VecNormalize
 
-from sb3_gps.algos import ISGPS, ConstrainedGPS, VariationalGPS
+from sb3_gps.algos import ISGPS, TBDP, ConstrainedGPS, CostWeighted, DAgger, PolicyGradient, VariationalGPS
 from sb3_gps.bench.config import (
     A2CHyperparams,
     Budget,
@@ -64,6 +64,8 @@ class Suite:
     :param budget: default budget of each run.
     :param evaluation: the evaluation settings.
     :param gps: GPS constructor settings.
+    :param hidden_sweep: a sweep axis over the policy's hidden units: each size is a run of its own
+        (``gps.hidden = (h,)``, label suffix ``-hH``); empty (default) for no sweep.
     """
 
     name: str
@@ -74,6 +76,7 @@ class Suite:
     budget: Budget = field(default_factory=Budget)
     evaluation: EvalSettings = field(default_factory=EvalSettings)
     gps: GPSSettings = field(default_factory=GPSSettings)
+    hidden_sweep: tuple[int, ...] = ()
 
 
 ALGORITHMS: dict[str, AlgoSpec] = {}
@@ -107,25 +110,95 @@ def register_suite(suite: Suite) -> Suite:
     return suite
 
 
-# ---------------------------------------------------------------------- GPS builders
-def _gps_builder(cls: type[ConstrainedGPS] | type[VariationalGPS] | type[ISGPS]) -> Builder:
+# ---------------------------------------------------------------------- GPS and baseline builders
+def _common(run: RunSpec, tensorboard_log: str | None) -> dict[str, Any]:
+    """The :class:`~sb3_gps.algos.base.GuidedPolicySearch` settings every GPS class and baseline takes."""
+    g = run.gps
+    return {
+        "n_conditions": g.n_conditions,
+        "horizon": g.horizon,
+        "seed": run.seed,
+        "initial_action_std": g.initial_action_std,
+        "policy_fit_iterations": g.policy_fit_iterations,
+        "policy_kwargs": {"net_arch": list(g.hidden)},
+        "tensorboard_log": tensorboard_log,
+        "n_threads": run.threads,
+    }
+
+
+def _gps_builder(cls: type[ConstrainedGPS] | type[VariationalGPS]) -> Builder:
     def build(run: RunSpec, tensorboard_log: str | None) -> BaseAlgorithm:
-        g = run.gps
-        common: dict[str, Any] = {
-            "n_conditions": g.n_conditions,
-            "horizon": g.horizon,
-            "seed": run.seed,
-            "initial_action_std": g.initial_action_std,
-            "policy_fit_iterations": g.policy_fit_iterations,
-            "policy_kwargs": {"net_arch": list(g.hidden)},
-            "tensorboard_log": tensorboard_log,
-            "n_threads": run.threads,
-        }
-        if cls is ISGPS:
-            return ISGPS("MlpPolicy", run.env_id, n_samples=g.n_samples, **common)
-        return cls("MlpPolicy", run.env_id, n_training_states=g.n_training_states, **common)
+        return cls(
+            "MlpPolicy", run.env_id, n_training_states=run.gps.n_training_states, **_common(run, tensorboard_log)
+        )
 
     return build
+
+
+@dataclass(frozen=True)
+class ISGPSVariant:
+    """The ISGPS flags of one registered variant (the thesis' ablations and prior methods of Fig. 5.4).
+
+    :param regularized: keep the ``-w_r log Z`` regularizer.
+    :param guided: guiding samples in the objective.
+    :param restart_distribution: the restart-distribution ablation.
+    :param pretraining: what the start fits (see :class:`~sb3_gps.algos.importance.ISGPS`).
+    :param adaptive_guiding: re-optimize the guiding distributions each iteration (adapted ISGPS).
+    """
+
+    regularized: bool = True
+    guided: bool = True
+    restart_distribution: bool = False
+    pretraining: Literal["guiding", "example", "none"] | None = None
+    adaptive_guiding: bool = False
+
+
+def _isgps_builder(variant: ISGPSVariant) -> Builder:
+    def build(run: RunSpec, tensorboard_log: str | None) -> BaseAlgorithm:
+        g = run.gps
+        return ISGPS(
+            "MlpPolicy",
+            run.env_id,
+            n_samples=g.n_samples,
+            policy_rollouts=g.rollouts,
+            regularized=variant.regularized,
+            guided=variant.guided,
+            restart_distribution=variant.restart_distribution,
+            pretraining=variant.pretraining,
+            adaptive_guiding=variant.adaptive_guiding,
+            **_common(run, tensorboard_log),
+        )
+
+    return build
+
+
+def _build_pg(run: RunSpec, tensorboard_log: str | None) -> BaseAlgorithm:
+    return PolicyGradient("MlpPolicy", run.env_id, n_rollouts=run.gps.rollouts, **_common(run, tensorboard_log))
+
+
+def _build_cost_weighted(run: RunSpec, tensorboard_log: str | None) -> BaseAlgorithm:
+    return CostWeighted(
+        "MlpPolicy", run.env_id, n_rollouts=run.gps.cost_weighted_rollouts, **_common(run, tensorboard_log)
+    )
+
+
+def _dagger_builder(weighted: bool) -> Builder:
+    def build(run: RunSpec, tensorboard_log: str | None) -> BaseAlgorithm:
+        g = run.gps
+        return DAgger(
+            "MlpPolicy",
+            run.env_id,
+            n_guiding_samples=g.n_samples,
+            n_rollouts=g.rollouts,
+            weighted=weighted,
+            **_common(run, tensorboard_log),
+        )
+
+    return build
+
+
+def _build_tbdp(run: RunSpec, tensorboard_log: str | None) -> BaseAlgorithm:
+    return TBDP("MlpPolicy", run.env_id, **_common(run, tensorboard_log))
 
 
 # ---------------------------------------------------------------------- SB3 builders
@@ -209,7 +282,65 @@ def _build_sac(run: RunSpec, tensorboard_log: str | None) -> BaseAlgorithm:
 
 register_algorithm(AlgoSpec("cgps", "gps", "ConstrainedGPS (thesis §5.4)", _gps_builder(ConstrainedGPS)))
 register_algorithm(AlgoSpec("vgps", "gps", "VariationalGPS (thesis §5.3)", _gps_builder(VariationalGPS)))
-register_algorithm(AlgoSpec("isgps", "gps", "ISGPS, importance-sampled GPS (thesis §5.2)", _gps_builder(ISGPS)))
+register_algorithm(
+    AlgoSpec("isgps", "gps", "ISGPS, importance-sampled GPS (thesis §5.2)", _isgps_builder(ISGPSVariant()))
+)
+register_algorithm(
+    AlgoSpec(
+        "isgps-unregularized",
+        "gps",
+        "ISGPS without the -w_r log Z regularizer (Fig. 5.4 ablation)",
+        _isgps_builder(ISGPSVariant(regularized=False)),
+    )
+)
+register_algorithm(
+    AlgoSpec(
+        "isgps-nonguided",
+        "gps",
+        "ISGPS pretrained on the guiding samples, which then stay out of the objective (Fig. 5.4 ablation)",
+        _isgps_builder(ISGPSVariant(guided=False, pretraining="guiding")),
+    )
+)
+register_algorithm(
+    AlgoSpec(
+        "isgps-restart",
+        "gps",
+        "ISGPS with the guiding samples' states as restart distributions (Fig. 5.4 ablation)",
+        _isgps_builder(ISGPSVariant(restart_distribution=True)),
+    )
+)
+register_algorithm(
+    AlgoSpec(
+        "single-example",
+        "gps",
+        "policy fit to the single initial example, then importance sampling without guiding samples (Fig. 5.4)",
+        _isgps_builder(ISGPSVariant(guided=False, pretraining="example")),
+    )
+)
+register_algorithm(
+    AlgoSpec(
+        "isgps-adapted",
+        "gps",
+        "ISGPS with adaptive guiding distributions (Fig. 5.5)",
+        _isgps_builder(ISGPSVariant(adaptive_guiding=True)),
+    )
+)
+register_algorithm(AlgoSpec("pg", "gps", "PolicyGradient: GPOMDP with a baseline (Fig. 5.4)", _build_pg))
+register_algorithm(AlgoSpec("dagger", "gps", "DAgger, the DDP controller as expert (Fig. 5.4)", _dagger_builder(False)))
+register_algorithm(
+    AlgoSpec(
+        "dagger-weighted",
+        "gps",
+        "weighted DAgger: pairs weighted by their density under the guiding distribution (Fig. 5.5)",
+        _dagger_builder(True),
+    )
+)
+register_algorithm(
+    AlgoSpec(
+        "cost-weighted", "gps", "CostWeighted, PoWER-like reweighting by exp(-cost) (Fig. 5.5)", _build_cost_weighted
+    )
+)
+register_algorithm(AlgoSpec("tbdp", "gps", "TBDP: nearest-neighbour lookup over the DDP controllers", _build_tbdp))
 register_algorithm(AlgoSpec("ppo", "sb3", "SB3 PPO, rl-zoo3 hyperparameters", _build_ppo))
 register_algorithm(AlgoSpec("a2c", "sb3", "SB3 A2C, rl-zoo3 hyperparameters", _build_a2c))
 register_algorithm(AlgoSpec("sac", "sb3", "SB3 SAC, rl-zoo3 hyperparameters", _build_sac))
@@ -251,5 +382,51 @@ register_suite(
         algos=(*GPS_ALGOS, "ppo", "sac", "a2c"),
         seeds=1,
         budget=Budget(wall_minutes=None, sim_steps=VS_PPO_SIM_STEPS),
+    )
+)
+
+THESIS_ENVS = ("sb3_gps/ThesisSwimmer-v0", "sb3_gps/ThesisHopper-v0", "sb3_gps/ThesisWalker2d-v0")
+"""The thesis models (:mod:`sb3_gps.envs.thesis_models`) of the fig5.4 and fig5.5 suites."""
+THESIS_EVALUATION = EvalSettings(
+    seeds=tuple(range(1000, 1010)),
+    max_steps=500,
+    cost_horizon=500,
+    periodic_episodes=2,
+    periodic_every_seconds=None,
+    periodic_every_iterations=5,
+    training_start_samples=10,
+)
+"""The thesis' evaluation (10 samples from the training start, noise of the policy removed, T = 500) beside
+10 held-out reset seeds; the stock return is then over the same 500 steps."""
+THESIS_BUDGET = Budget(wall_minutes=30.0, max_iterations=40)
+"""Provisional reduced scale of a fig5.4/fig5.5 run (the thesis plots up to ~100 iterations): 30 minutes or
+40 iterations, whichever comes first, not counting the initial DDP planning's share of the wall budget.
+To be set from the first runs so that both suites at 2 seeds fit the issue's 6 hours."""
+
+register_suite(
+    Suite(
+        name="fig5.4",
+        description="thesis Fig. 5.4: ISGPS, its ablations, single example, PG, DAgger on the thesis models "
+        "(10 rollouts/iteration, 40 guiding samples)",
+        envs=THESIS_ENVS,
+        algos=("isgps", "isgps-unregularized", "isgps-nonguided", "isgps-restart", "single-example", "pg", "dagger"),
+        seeds=2,
+        budget=THESIS_BUDGET,
+        evaluation=THESIS_EVALUATION,
+        gps=GPSSettings(n_conditions=1, horizon=500, n_samples=40, rollouts=10, hidden=(50,)),
+    )
+)
+register_suite(
+    Suite(
+        name="fig5.5",
+        description="thesis Fig. 5.5: CGPS, VGPS, ISGPS, adapted ISGPS, cost-weighted (1000 samples/iteration), "
+        "weighted DAgger on the thesis swimmer and walker, 5 to 100 hidden units",
+        envs=("sb3_gps/ThesisSwimmer-v0", "sb3_gps/ThesisWalker2d-v0"),
+        algos=(*GPS_ALGOS, "isgps-adapted", "cost-weighted", "dagger-weighted"),
+        seeds=2,
+        budget=THESIS_BUDGET,
+        evaluation=THESIS_EVALUATION,
+        gps=GPSSettings(n_conditions=1, horizon=500, n_samples=40, rollouts=10, cost_weighted_rollouts=1000),
+        hidden_sweep=(5, 10, 20, 50, 100),
     )
 )

@@ -80,7 +80,7 @@ def plan_runs(
     train_on_gps_cost: bool = False,
     progress: bool = False,
 ) -> list[RunSpec]:
-    """The runs of a suite, in order env, algo, seed.
+    """The runs of a suite, in order env, algo, sweep point (``Suite.hidden_sweep``), seed.
 
     :param suite: the suite.
     :param out: the benchmark's root directory.
@@ -105,6 +105,8 @@ def plan_runs(
             budget.max_iterations,
             ", ".join(tiny),
         )
+    # The sweep axis: one (settings, label suffix) per point, or the suite's settings alone.
+    points = [(replace(suite.gps, hidden=(h,)), f"h{h}") for h in suite.hidden_sweep] or [(suite.gps, "")]
     return [
         RunSpec(
             suite=suite.name,
@@ -113,13 +115,15 @@ def plan_runs(
             seed=seed,
             budget=budget,
             evaluation=suite.evaluation,
-            gps=suite.gps,
+            gps=gps,
             train_on_gps_cost=train_on_gps_cost and ALGORITHMS[algo].family == "sb3",
             out=Path(out),
             progress=progress,
+            variant=variant,
         )
         for env in (tuple(envs) if envs else suite.envs)
         for algo in algos
+        for gps, variant in points
         for seed in range(suite.seeds if seeds is None else seeds)
     ]
 
@@ -180,10 +184,23 @@ def execute_run(spec: RunSpec) -> dict[str, Any]:
         venv = model.get_env()
         if venv is not None and hasattr(venv, "obs_rms"):
             venv.save(str(run_dir / "vecnormalize.pkl"))  # type: ignore[attr-defined]
+        from sb3_gps.bench.evaluation import (
+            env_steps,
+            evaluate_training_start,
+            iterations,
+            model_predictor,
+            sim_steps,
+        )
+
         extra: dict[str, Any] = {}
         if algo.family == "gps":
-            extra["guiding_cost"] = float(np.mean(model.nominal_trajectory_costs()))  # type: ignore[attr-defined]
-        from sb3_gps.bench.evaluation import env_steps, iterations, sim_steps
+            guiding = model.nominal_trajectory_costs()  # type: ignore[attr-defined]
+            if guiding:  # the baselines without trajectory distributions have none
+                extra["guiding_cost"] = float(np.mean(guiding))
+        if spec.evaluation.training_start_samples > 0:
+            extra["training_start"] = evaluate_training_start(
+                model_predictor(model), spec.env_id, spec.evaluation
+            ).to_dict()
 
         result = {
             "version": RESULT_VERSION,
