@@ -135,3 +135,9 @@ def test_cut_down_fig54_run_of_the_policy_gradient_reports_the_training_start(tm
     assert "guiding_cost" not in result["extra"]
     start = result["extra"]["training_start"]
     assert len(start["episodes"]) == 2 and np.isfinite(start["cost"])
+    assert main(["report", str(tmp_path)]) == 0
+    md = (tmp_path / "report" / "report.md").read_text()
+    assert "cost from training start |" in md
+    (row,) = [line for line in md.splitlines() if line.startswith("| test-fig5.4 |")]
+    assert row.rstrip(" |").endswith(f"{start['cost']:.3g} (0)")
+    assert (tmp_path / "report" / "test-fig5.4_sb3_gps_ThesisSwimmer-v0.png").is_file()

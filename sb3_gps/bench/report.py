@@ -20,7 +20,19 @@ import numpy as np
 
 logger = logging.getLogger(__name__)
 
-METRICS = ("return", "cost", "fall_rate", "velocity", "env_steps", "sim_steps", "train_wall_s", "iterations")
+METRICS = (
+    "return",
+    "cost",
+    "fall_rate",
+    "velocity",
+    "env_steps",
+    "sim_steps",
+    "train_wall_s",
+    "iterations",
+    "start_cost",
+)
+"""``start_cost``: the thesis' measure, the mean GPS cost of the samples from the training start
+(``EvalSettings.training_start_samples``; absent, and so omitted, in suites that do not ask for it)."""
 """Summarized quantities (final evaluation and budgets used)."""
 
 
@@ -94,9 +106,18 @@ def _label(result: dict[str, Any]) -> str:
 
 def _metric(result: dict[str, Any], name: str) -> float:
     final = result["final"]
+    if name == "start_cost":
+        start = result.get("extra", {}).get("training_start")
+        return float("nan") if start is None else float(start["cost"])
     if name in ("return", "cost", "fall_rate", "velocity"):
         return float(final["ret" if name == "return" else name])
     return float(result[name])
+
+
+def _values(results: list[dict[str, Any]], name: str) -> list[float]:
+    """A metric's per-seed values; for ``start_cost`` only of the runs that measured it."""
+    values = [_metric(r, name) for r in results]
+    return [v for v in values if np.isfinite(v)] if name == "start_cost" else values
 
 
 def summarize(results: list[dict[str, Any]]) -> list[Row]:
@@ -111,7 +132,7 @@ def summarize(results: list[dict[str, Any]]) -> list[Row]:
         groups[(s["suite"], s["env_id"], s.get("label", s["algo"]))].append(r)
     rows = []
     for (suite, env, algo), rs in sorted(groups.items()):
-        stats = {m: Stat.of([_metric(r, m) for r in rs]) for m in METRICS}
+        stats = {m: Stat.of(_values(rs, m)) for m in METRICS}
         rows.append(Row(suite, env, algo, len(rs), stats))
     return rows
 
@@ -127,14 +148,17 @@ def markdown_table(rows: list[Row]) -> str:
 
     :param rows: the summary rows.
     """
-    head = "| suite | env | algo | seeds | return | GPS cost | fall rate | velocity | env steps | sim steps | wall s |"
-    lines = [head, "|" + "---|" * 11]
+    head = (
+        "| suite | env | algo | seeds | return | GPS cost | fall rate | velocity | env steps | sim steps | wall s "
+        "| cost from training start |"
+    )
+    lines = [head, "|" + "---|" * 12]
     for r in rows:
         s = r.stats
         lines.append(
             f"| {r.suite} | {r.env} | {r.algo} | {r.seeds} | {_fmt(s['return'])} | {_fmt(s['cost'])} | "
             f"{_fmt(s['fall_rate'], 2)} | {_fmt(s['velocity'])} | {_fmt(s['env_steps'])} | {_fmt(s['sim_steps'])} | "
-            f"{_fmt(s['train_wall_s'])} |"
+            f"{_fmt(s['train_wall_s'])} | {_fmt(s['start_cost'])} |"
         )
     return "\n".join(lines) + "\n"
 
@@ -181,7 +205,8 @@ def plot_curves(results: list[dict[str, Any]], out_dir: Path) -> list[Path]:
         axs[0][0].legend(fontsize=8)
         fig.suptitle(f"{suite}: {env}")
         fig.tight_layout()
-        path = out_dir / f"{suite}_{env}.png"
+        # Namespaced ids (sb3_gps/ThesisHopper-v0) must not become folders.
+        path = out_dir / f"{suite}_{env.replace('/', '_')}.png"
         fig.savefig(path, dpi=100)
         plt.close(fig)
         written.append(path)
