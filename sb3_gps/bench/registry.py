@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import logging
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import asdict, dataclass, field
 from typing import Any, Literal, TypeVar
 
 from stable_baselines3 import A2C, PPO, SAC
@@ -161,11 +161,7 @@ def _isgps_builder(variant: ISGPSVariant) -> Builder:
             run.env_id,
             n_samples=g.n_samples,
             policy_rollouts=g.rollouts,
-            regularized=variant.regularized,
-            guided=variant.guided,
-            restart_distribution=variant.restart_distribution,
-            pretraining=variant.pretraining,
-            adaptive_guiding=variant.adaptive_guiding,
+            **asdict(variant),  # the fields are ISGPS' parameter names
             **_common(run, tensorboard_log),
         )
 

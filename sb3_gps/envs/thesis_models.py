@@ -94,7 +94,8 @@ class MotorNoise:
 
 
 class _ThesisModel:
-    """What the three variants add to their stock env: contacts, noisy motors (``do_simulation``)."""
+    """What the three variants add to their stock env (listed before it in the bases, so this ``do_simulation``
+    wraps the stock one): smoothed contacts, noisy motors."""
 
     model: mujoco.MjModel
     np_random: np.random.Generator
@@ -111,9 +112,10 @@ class _ThesisModel:
         self.motor = MotorNoise(motor_noise, average_control, nu)
         self.last_motor_noise = np.zeros(nu)
 
-    def _noisy(self, ctrl: Any) -> NDArray[np.float64]:
+    def do_simulation(self, ctrl: Any, n_frames: int) -> None:
+        """The stock env's simulation (next in the MRO) of the commanded action plus this step's motor noise."""
         self.last_motor_noise = self.motor.draw(self.np_random)
-        return np.asarray(ctrl, dtype=np.float64) + self.last_motor_noise
+        super().do_simulation(np.asarray(ctrl, dtype=np.float64) + self.last_motor_noise, n_frames)  # type: ignore[misc]
 
 
 class ThesisSwimmerEnv(_ThesisModel, SwimmerEnv):
@@ -134,10 +136,6 @@ class ThesisSwimmerEnv(_ThesisModel, SwimmerEnv):
     ) -> None:
         SwimmerEnv.__init__(self, frame_skip=frame_skip, **kwargs)
         self._setup_thesis(None, motor_noise, average_control)
-
-    def do_simulation(self, ctrl: Any, n_frames: int) -> None:
-        """The stock simulation of the commanded action plus this step's motor noise."""
-        SwimmerEnv.do_simulation(self, self._noisy(ctrl), n_frames)
 
 
 class ThesisHopperEnv(_ThesisModel, HopperEnv):
@@ -161,10 +159,6 @@ class ThesisHopperEnv(_ThesisModel, HopperEnv):
         HopperEnv.__init__(self, frame_skip=frame_skip, **kwargs)
         self._setup_thesis(contacts, motor_noise, average_control)
 
-    def do_simulation(self, ctrl: Any, n_frames: int) -> None:
-        """The stock simulation of the commanded action plus this step's motor noise."""
-        HopperEnv.do_simulation(self, self._noisy(ctrl), n_frames)
-
 
 class ThesisWalker2dEnv(_ThesisModel, Walker2dEnv):
     """Walker2d-v5 at the thesis' 0.01 s step, smoothed contacts, noisy motors (module docstring).
@@ -186,7 +180,3 @@ class ThesisWalker2dEnv(_ThesisModel, Walker2dEnv):
     ) -> None:
         Walker2dEnv.__init__(self, frame_skip=frame_skip, **kwargs)
         self._setup_thesis(contacts, motor_noise, average_control)
-
-    def do_simulation(self, ctrl: Any, n_frames: int) -> None:
-        """The stock simulation of the commanded action plus this step's motor noise."""
-        Walker2dEnv.do_simulation(self, self._noisy(ctrl), n_frames)
