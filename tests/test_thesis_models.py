@@ -33,6 +33,9 @@ def test_thesis_model_makes_passes_check_env_and_has_the_thesis_step_horizon_and
         np.testing.assert_array_equal(u.model.geom_solref, np.tile(SMOOTH_CONTACTS.solref, (u.model.ngeom, 1)))
         np.testing.assert_array_equal(u.model.geom_solimp, np.tile(SMOOTH_CONTACTS.solimp, (u.model.ngeom, 1)))
         assert not np.array_equal(stock.model.geom_solref, u.model.geom_solref)
+        rough = gym.make(env_id, smooth_contacts=False).unwrapped
+        np.testing.assert_array_equal(rough.model.geom_solref, stock.model.geom_solref)
+        np.testing.assert_array_equal(rough.model.geom_solimp, stock.model.geom_solimp)
     else:
         np.testing.assert_array_equal(u.model.geom_solref, stock.model.geom_solref)
     check_env(gym.make(env_id).unwrapped, skip_render_check=True)

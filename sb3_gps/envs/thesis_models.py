@@ -31,7 +31,7 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, ClassVar
 
 import mujoco
 import numpy as np
@@ -94,23 +94,42 @@ class MotorNoise:
 
 
 class _ThesisModel:
-    """What the three variants add to their stock env (listed before it in the bases, so this ``do_simulation``
-    wraps the stock one): smoothed contacts, noisy motors."""
+    """What the three variants add to their stock env (listed before it in the bases, so this ``__init__`` and
+    ``do_simulation`` wrap the stock ones): the thesis' step, smoothed contacts, noisy motors.
 
+    :param motor_noise: noise std as a fraction of ``average_control`` (default 0.1).
+    :param average_control: average ``|u|`` per actuator (control units); ``None`` means half the control
+        range.
+    :param smooth_contacts: set the variant's :attr:`thesis_contacts` (default ``True``; ``False`` keeps the
+        stock contacts).
+    :param frame_skip: physics steps per control step; ``None`` means the variant's :attr:`thesis_frame_skip`.
+    :param kwargs: the stock env's other arguments.
+    """
+
+    thesis_frame_skip: ClassVar[int]
+    """Physics steps per control step that make the thesis' time step."""
+    thesis_contacts: ClassVar[ContactSmoothing | None]
+    """The variant's smoothed contacts (``None``: a model without ground contact)."""
     model: mujoco.MjModel
     np_random: np.random.Generator
-    motor: MotorNoise
-    last_motor_noise: NDArray[np.float64]
 
-    def _setup_thesis(self, contacts: ContactSmoothing | None, motor_noise: float, average_control: Any) -> None:
-        if contacts is not None:
-            contacts.apply(self.model)
+    def __init__(
+        self,
+        motor_noise: float = 0.1,
+        average_control: float | Sequence[float] | None = None,
+        smooth_contacts: bool = True,
+        frame_skip: int | None = None,
+        **kwargs: Any,
+    ) -> None:
+        super().__init__(frame_skip=self.thesis_frame_skip if frame_skip is None else frame_skip, **kwargs)  # type: ignore[call-arg]
+        if smooth_contacts and self.thesis_contacts is not None:
+            self.thesis_contacts.apply(self.model)
         nu = int(self.model.nu)
         if average_control is None:
             lo, hi = self.model.actuator_ctrlrange[:, 0], self.model.actuator_ctrlrange[:, 1]
             average_control = 0.5 * (hi - lo) / 2.0
         self.motor = MotorNoise(motor_noise, average_control, nu)
-        self.last_motor_noise = np.zeros(nu)
+        self.last_motor_noise: NDArray[np.float64] = np.zeros(nu)
 
     def do_simulation(self, ctrl: Any, n_frames: int) -> None:
         """The stock env's simulation (next in the MRO) of the commanded action plus this step's motor noise."""
@@ -119,64 +138,24 @@ class _ThesisModel:
 
 
 class ThesisSwimmerEnv(_ThesisModel, SwimmerEnv):
-    """Swimmer-v5 at the thesis' 0.05 s step with noisy motors (module docstring).
+    """Swimmer-v5 at the thesis' 0.05 s step (5 x 0.01 s) with noisy motors; parameters of
+    :class:`_ThesisModel` (module docstring)."""
 
-    :param motor_noise: noise std as a fraction of ``average_control`` (default 0.1).
-    :param average_control: average ``|u|`` per actuator; ``None`` means half the control range.
-    :param frame_skip: physics steps per control step (default 5: 0.05 s).
-    :param kwargs: ``SwimmerEnv``'s other arguments.
-    """
-
-    def __init__(
-        self,
-        motor_noise: float = 0.1,
-        average_control: float | Sequence[float] | None = None,
-        frame_skip: int = 5,
-        **kwargs: Any,
-    ) -> None:
-        SwimmerEnv.__init__(self, frame_skip=frame_skip, **kwargs)
-        self._setup_thesis(None, motor_noise, average_control)
+    thesis_frame_skip = 5
+    thesis_contacts = None
 
 
 class ThesisHopperEnv(_ThesisModel, HopperEnv):
-    """Hopper-v5 at the thesis' 0.02 s step, smoothed contacts, noisy motors (module docstring).
+    """Hopper-v5 at the thesis' 0.02 s step (10 x 0.002 s), :data:`SMOOTH_CONTACTS`, noisy motors; parameters of
+    :class:`_ThesisModel` (module docstring)."""
 
-    :param motor_noise: noise std as a fraction of ``average_control`` (default 0.1).
-    :param average_control: average ``|u|`` per actuator; ``None`` means half the control range.
-    :param contacts: the contact softness (default :data:`SMOOTH_CONTACTS`; ``None`` keeps the stock one).
-    :param frame_skip: physics steps per control step (default 10: 0.02 s).
-    :param kwargs: ``HopperEnv``'s other arguments.
-    """
-
-    def __init__(
-        self,
-        motor_noise: float = 0.1,
-        average_control: float | Sequence[float] | None = None,
-        contacts: ContactSmoothing | None = SMOOTH_CONTACTS,
-        frame_skip: int = 10,
-        **kwargs: Any,
-    ) -> None:
-        HopperEnv.__init__(self, frame_skip=frame_skip, **kwargs)
-        self._setup_thesis(contacts, motor_noise, average_control)
+    thesis_frame_skip = 10
+    thesis_contacts = SMOOTH_CONTACTS
 
 
 class ThesisWalker2dEnv(_ThesisModel, Walker2dEnv):
-    """Walker2d-v5 at the thesis' 0.01 s step, smoothed contacts, noisy motors (module docstring).
+    """Walker2d-v5 at the thesis' 0.01 s step (5 x 0.002 s), :data:`SMOOTH_CONTACTS`, noisy motors; parameters
+    of :class:`_ThesisModel` (module docstring)."""
 
-    :param motor_noise: noise std as a fraction of ``average_control`` (default 0.1).
-    :param average_control: average ``|u|`` per actuator; ``None`` means half the control range.
-    :param contacts: the contact softness (default :data:`SMOOTH_CONTACTS`; ``None`` keeps the stock one).
-    :param frame_skip: physics steps per control step (default 5: 0.01 s).
-    :param kwargs: ``Walker2dEnv``'s other arguments.
-    """
-
-    def __init__(
-        self,
-        motor_noise: float = 0.1,
-        average_control: float | Sequence[float] | None = None,
-        contacts: ContactSmoothing | None = SMOOTH_CONTACTS,
-        frame_skip: int = 5,
-        **kwargs: Any,
-    ) -> None:
-        Walker2dEnv.__init__(self, frame_skip=frame_skip, **kwargs)
-        self._setup_thesis(contacts, motor_noise, average_control)
+    thesis_frame_skip = 5
+    thesis_contacts = SMOOTH_CONTACTS
