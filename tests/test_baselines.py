@@ -348,3 +348,30 @@ def test_isgps_pretraining_on_the_single_example_or_the_guiding_samples(demos):
     np.testing.assert_allclose(example.policy.action_std(), q_std, rtol=1e-6)
     np.testing.assert_array_equal(example.best_theta, example.policy.get_numpy())
     assert not np.array_equal(nonguided.best_theta, none.best_theta)
+
+
+def test_isgps_adaptive_samples_sets_the_new_guiding_samples_per_iteration(demos):
+    from sb3_gps import ISGPS
+
+    model = ISGPS(
+        "MlpPolicy",
+        "Hopper-v5",
+        horizon=T_DEMO,
+        demonstrations=demos,
+        n_samples=3,
+        policy_rollouts=2,
+        adaptive_guiding=True,
+        adaptive_samples=1,
+        trajopt_iterations=1,
+        is_iterations=5,
+        n_threads=1,
+        seed=0,
+    )
+    assert model.adaptive_samples == 1 and model.steps_per_iteration == 2 * (2 + 1) * T_DEMO
+    model.learn(model.initial_steps)
+    guiding = [int(s.guiding.sum()) for s in model.sample_sets]
+    model.learn(model.steps_per_iteration, reset_num_timesteps=False)
+    assert [int(s.guiding.sum()) for s in model.sample_sets] == [g + 1 for g in guiding]
+    assert ISGPS("MlpPolicy", "Hopper-v5", n_samples=4).adaptive_samples == 4
+    with pytest.raises(ValueError, match="adaptive_samples"):
+        ISGPS("MlpPolicy", "Hopper-v5", adaptive_samples=0)

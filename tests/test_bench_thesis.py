@@ -73,10 +73,16 @@ def test_registered_baselines_build_their_class_with_the_suite_settings(name):
         "dagger-weighted": {"weighted": True},
         "cost-weighted": {"n_rollouts": 1000},
         "isgps-unregularized": {"regularized": False, "guided": True, "pretraining": "guiding"},
-        "isgps-nonguided": {"guided": False, "pretraining": "guiding", "policy_rollouts": 10, "n_samples": 40},
+        "isgps-nonguided": {
+            "adaptive_guiding": False,
+            "guided": False,
+            "pretraining": "guiding",
+            "policy_rollouts": 10,
+            "n_samples": 40,
+        },
         "isgps-restart": {"restart_distribution": True, "guided": True},
         "single-example": {"guided": False, "pretraining": "example"},
-        "isgps-adapted": {"adaptive_guiding": True, "regularized": True},
+        "isgps-adapted": {"adaptive_guiding": True, "regularized": True, "adaptive_samples": 10, "n_samples": 40},
         "tbdp": {},
     }[name]
     for k, v in flags.items():
@@ -127,10 +133,12 @@ def test_cut_down_fig54_run_of_the_policy_gradient_reports_the_training_start(tm
             gps=replace(fig.gps, horizon=30, rollouts=3),
         )
     )
-    assert main(["run", "test-fig5.4", "--out", str(tmp_path), "--no-progress"]) == 0
-    (spec,) = plan_runs(suite, tmp_path)
+    # --hidden makes the hidden units a sweep axis of any suite (here one point).
+    assert main(["run", "test-fig5.4", "--out", str(tmp_path), "--no-progress", "--hidden", "4"]) == 0
+    (spec,) = plan_runs(replace(suite, hidden_sweep=(4,)), tmp_path)
+    assert spec.label == "pg-h4" and spec.gps.hidden == (4,)
     result = load_result(spec)
-    assert result is not None and result["iterations"] == 1
+    assert result is not None and result["iterations"] == 1 and result["spec"]["gps"]["hidden"] == [4]
     assert result["env_steps"] == 30 * (1 + 3) == result["sim_steps"]
     assert "guiding_cost" not in result["extra"]
     start = result["extra"]["training_start"]
@@ -138,6 +146,6 @@ def test_cut_down_fig54_run_of_the_policy_gradient_reports_the_training_start(tm
     assert main(["report", str(tmp_path)]) == 0
     md = (tmp_path / "report" / "report.md").read_text()
     assert "cost from training start |" in md
-    (row,) = [line for line in md.splitlines() if line.startswith("| test-fig5.4 |")]
+    (row,) = [line for line in md.splitlines() if line.startswith("| test-fig5.4 | sb3_gps/ThesisSwimmer-v0 | pg-h4 |")]
     assert row.rstrip(" |").endswith(f"{start['cost']:.3g} (0)")
     assert (tmp_path / "report" / "test-fig5.4_sb3_gps_ThesisSwimmer-v0.png").is_file()

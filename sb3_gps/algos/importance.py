@@ -193,7 +193,7 @@ class ISGPS(GuidedPolicySearch):
     :param policy: ``"MlpPolicy"`` or a GaussianMlpPolicy class.
     :param env: a Gymnasium MuJoCo env or id (``None`` only when ``load`` builds the model).
     :param n_samples: guiding samples, rollouts of each guiding distribution per condition, drawn at the
-        start and after every adaptive guiding update (default 5).
+        start and, unless ``adaptive_samples`` is given, after every adaptive guiding update (default 5).
     :param policy_rollouts: samples of the new policy per condition and iteration (default 5).
     :param max_active_samples: non-guiding samples per condition in the objective's subset ``S_k``
         (default 20).
@@ -202,6 +202,8 @@ class ISGPS(GuidedPolicySearch):
     :param w_r_min: lower clamp of ``w_r`` (default 1e-6, the thesis).
     :param w_r_max: upper clamp (default 1e-2, the thesis).
     :param resample_after: consecutive failed iterations before resampling ``pi_theta*`` (default 4).
+    :param adaptive_samples: samples of each re-optimized guiding distribution per iteration with
+        ``adaptive_guiding``; ``None`` (default) means ``n_samples`` (the thesis' adapted variant drew 10).
     :param adaptive_guiding: re-optimize the guiding distributions against ``l - log pi_theta`` each
         iteration (default ``False``: "many domains do not require adaptive samples").
     :param trajopt_iterations: soft iLQG iterations of each adaptive guiding update (default 3).
@@ -237,6 +239,7 @@ class ISGPS(GuidedPolicySearch):
         w_r_max: float = 1e-2,
         resample_after: int = 4,
         adaptive_guiding: bool = False,
+        adaptive_samples: int | None = None,
         trajopt_iterations: int = 3,
         regularized: bool = True,
         guided: bool = True,
@@ -263,6 +266,10 @@ class ISGPS(GuidedPolicySearch):
                 "restart_distribution needs guided=True (its restart states come from the guiding samples)"
             )
         self.n_samples = int(n_samples)
+        if adaptive_samples is not None and adaptive_samples < 1:
+            raise ValueError(f"adaptive_samples must be >= 1 or None, got {adaptive_samples}")
+        # Kept as given: a model saved before the setting existed loads with None, i.e. n_samples.
+        self._adaptive_samples = None if adaptive_samples is None else int(adaptive_samples)
         self.policy_rollouts = int(policy_rollouts)
         self.max_active_samples = int(max_active_samples)
         self.max_stored_samples = int(max_stored_samples)
@@ -287,9 +294,14 @@ class ISGPS(GuidedPolicySearch):
         super().__init__(policy, env, temperature=temperature, initial_action_std=initial_action_std, **kwargs)
 
     @property
+    def adaptive_samples(self) -> int:
+        """Samples of each re-optimized guiding distribution per adaptive iteration."""
+        return self.n_samples if self._adaptive_samples is None else self._adaptive_samples
+
+    @property
     def steps_per_iteration(self) -> int:
         """Nominal sample env steps per iteration: the new policy's rollouts (plus adaptive guiding samples)."""
-        per = self.policy_rollouts + (self.n_samples if self.adaptive_guiding else 0)
+        per = self.policy_rollouts + (self.adaptive_samples if self.adaptive_guiding else 0)
         return len(self.conditions) * per * self.horizon
 
     @property
@@ -548,7 +560,7 @@ class ISGPS(GuidedPolicySearch):
                     logger.warning("ISGPS: no adaptive guiding distribution for condition %d; kept the old one", c)
                     continue
                 self.controllers[c] = res.controller
-                X, U = self._sample(res.controller, x0, self.n_samples)
+                X, U = self._sample(res.controller, x0, self.adaptive_samples)
                 self._add_samples(c, GuidingSampler(res.controller), X, U, guiding=True)
         finally:
             pol.set_from_numpy(self.best_theta if self.best_theta is not None else theta)

@@ -15,6 +15,7 @@ import argparse
 import logging
 import sys
 from collections.abc import Sequence
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
@@ -35,6 +36,9 @@ def _parser() -> argparse.ArgumentParser:
     r.add_argument("--envs", nargs="+", default=None, help="env ids (default: the suite's)")
     r.add_argument("--algos", nargs="+", default=None, help="algorithms (default: the suite's)")
     r.add_argument("--seeds", type=int, default=None, help="number of seeds 0..N-1 (default: the suite's)")
+    r.add_argument(
+        "--hidden", type=int, nargs="+", default=None, help="hidden-unit sweep points (default: the suite's sweep)"
+    )
     b = r.add_mutually_exclusive_group()
     b.add_argument("--budget-minutes", type=float, default=None, help="wall-clock budget per run")
     b.add_argument(
@@ -100,6 +104,8 @@ def cmd_run(args: argparse.Namespace) -> int:
     from sb3_gps.bench.runner import load_result, plan_runs, run_local
 
     suite = SUITES[args.suite]
+    if args.hidden:
+        suite = replace(suite, hidden_sweep=tuple(args.hidden))
     progress = not args.no_progress
     specs = plan_runs(
         suite,

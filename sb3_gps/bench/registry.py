@@ -144,6 +144,7 @@ class ISGPSVariant:
     :param restart_distribution: the restart-distribution ablation.
     :param pretraining: what the start fits (see :class:`~sb3_gps.algos.importance.ISGPS`).
     :param adaptive_guiding: re-optimize the guiding distributions each iteration (adapted ISGPS).
+    :param adaptive_samples: samples of each re-optimized guiding distribution (``None``: ``n_samples``).
     """
 
     regularized: bool = True
@@ -151,6 +152,7 @@ class ISGPSVariant:
     restart_distribution: bool = False
     pretraining: Literal["guiding", "example", "none"] | None = None
     adaptive_guiding: bool = False
+    adaptive_samples: int | None = None
 
 
 def _isgps_builder(variant: ISGPSVariant) -> Builder:
@@ -317,8 +319,8 @@ register_algorithm(
     AlgoSpec(
         "isgps-adapted",
         "gps",
-        "ISGPS with adaptive guiding distributions (Fig. 5.5)",
-        _isgps_builder(ISGPSVariant(adaptive_guiding=True)),
+        "ISGPS with adaptive guiding distributions, 10 adaptive samples per iteration (Fig. 5.5)",
+        _isgps_builder(ISGPSVariant(adaptive_guiding=True, adaptive_samples=10)),
     )
 )
 register_algorithm(AlgoSpec("pg", "gps", "PolicyGradient: GPOMDP with a baseline (Fig. 5.4)", _build_pg))
