@@ -12,6 +12,7 @@ the class keeps the shared base's (unused) Gaussian MLP ``policy`` only for the 
 from __future__ import annotations
 
 import time
+from collections.abc import Callable
 from typing import Any
 
 import numpy as np
@@ -28,16 +29,23 @@ TABLE_GROUP = "table_"
 
 
 class _TableOnStates:
-    """The lookup policy as a :class:`~sb3_gps.dynamics.base.FeedbackPolicy` on states (deterministic)."""
+    """The lookup policy as a :class:`~sb3_gps.dynamics.base.FeedbackPolicy` on states (deterministic).
 
-    def __init__(self, table: NearestControllerTable, obs: Any, horizon: int) -> None:
+    :param table: the lookup table.
+    :param obs: maps states ``[..., nx]`` to observations (the dynamics' ``obs``).
+    :param horizon: steps to act for.
+    """
+
+    def __init__(self, table: NearestControllerTable, obs: Callable[[Array], Array], horizon: int) -> None:
         self._table, self._obs, self._horizon = table, obs, int(horizon)
 
     @property
     def horizon(self) -> int:
+        """Number of steps ``T``."""
         return self._horizon
 
     def act(self, t: int, x: Array, noise: Array | None = None) -> Array:
+        """The nearest point's feedback action at states ``x[..., nx]`` (``t`` and ``noise`` unused)."""
         return self._table.act(self._obs(np.asarray(x, dtype=np.float64)))
 
 
