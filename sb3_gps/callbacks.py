@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import logging
+import time
 from collections.abc import Sequence
 from pathlib import Path
 
@@ -58,8 +59,11 @@ class KeepBestPolicy(BaseCallback):
     :param max_steps: episode length (default 1000, gymnasium's stock limit).
     :param restore_at_end: load the best parameters into the model when training ends (default ``True``).
     :param best_model_save_path: also ``model.save`` here each time the best improves, or ``None``.
+    :param min_interval_s: evaluate at most once per this many seconds of wall-clock (the first and the
+        last collection phases are always evaluated), or ``None`` for every phase. An SB3 algorithm ends a
+        rollout every few thousand steps, which is too often for 1000-step evaluations.
     :param verbose: SB3's verbosity.
-    :raises ValueError: for no seeds or ``max_steps < 1``.
+    :raises ValueError: for no seeds, ``max_steps < 1`` or a negative ``min_interval_s``.
     """
 
     def __init__(
@@ -69,31 +73,53 @@ class KeepBestPolicy(BaseCallback):
         max_steps: int = 1000,
         restore_at_end: bool = True,
         best_model_save_path: str | Path | None = None,
+        min_interval_s: float | None = None,
         verbose: int = 0,
     ) -> None:
         super().__init__(verbose=verbose)
         if len(seeds) == 0 or max_steps < 1:
             raise ValueError(f"need at least one seed and max_steps >= 1, got {list(seeds)}, {max_steps}")
+        if min_interval_s is not None and not min_interval_s >= 0.0:
+            raise ValueError(f"min_interval_s must be >= 0, got {min_interval_s}")
+        self.min_interval_s = min_interval_s
+        self._last_eval: float | None = None
         self.env_id = env_id
         self.seeds = [int(s) for s in seeds]
         self.max_steps = int(max_steps)
         self.restore_at_end = bool(restore_at_end)
         self.best_model_save_path = None if best_model_save_path is None else Path(best_model_save_path)
         self.best_return = -np.inf
+        #: The :meth:`_position` (GPS iteration, or SB3 ``num_timesteps``) of the best policy.
         self.best_iteration = -1
+        #: ``(position, mean held-out return)`` of every evaluation.
         self.evaluations: list[tuple[int, float]] = []
         self._best_state: dict[str, th.Tensor] | None = None
 
     def _on_step(self) -> bool:
         return True
 
+    def _position(self) -> int:
+        """Where training is: a GPS model's ``iteration``, an SB3 model's ``num_timesteps``."""
+        return int(getattr(self.model, "iteration", self.model.num_timesteps))
+
     def _on_rollout_end(self) -> None:
+        now = time.perf_counter()
+        if (
+            self.min_interval_s is not None
+            and self._last_eval is not None
+            and now - self._last_eval < self.min_interval_s
+        ):
+            return
+        self._last_eval = now
+        self._evaluate()
+
+    def _evaluate(self) -> None:
         model = self.model
         episodes = evaluate_policy_episodes(
             lambda o: model.predict(o, deterministic=True)[0], self.env_id, self.seeds, max_steps=self.max_steps
         )
         score = float(np.mean([ep.total_reward for ep in episodes]))
-        iteration = int(getattr(model, "iteration", 0))
+        iteration = self._position()
         self.evaluations.append((iteration, score))
         self.logger.record("best/eval_return", score)
         if score > self.best_return:
@@ -106,6 +132,12 @@ class KeepBestPolicy(BaseCallback):
         self.logger.record("best/best_iteration", self.best_iteration)
 
     def _on_training_end(self) -> None:
+        if (
+            self.min_interval_s is not None
+            and self.evaluations
+            and self.evaluations[-1][0] != getattr(self.model, "iteration", None)
+        ):
+            self._evaluate()  # the final policy competes too
         if self.restore_at_end and self._best_state is not None:
             self.model.policy.load_state_dict(self._best_state)
             if self.verbose:

@@ -35,7 +35,12 @@ Ablations (used by the benchmark issue): ``regularized=False`` sets ``w_r = 0`` 
 prior work); ``guided=False`` keeps the guiding samples out of the objective (no pretraining; the policy
 starts from its initialization and learns from its own samples only); ``restart_distribution=True``
 replaces the guiding samples by rollouts of the policy started from states along the guiding samples
-(uniformly random times), the restart-distribution baseline.
+(uniformly random times), the restart-distribution baseline. ``pretraining`` says what line 3 fits:
+the guiding samples (``"guiding"``, the default with ``guided=True``), the single initial example, the
+nominal trajectory of each guiding distribution (``"example"``: with ``guided=False`` the thesis' "single
+example" prior method), or nothing (``"none"``, the default with ``guided=False``). The thesis' "non-guided"
+variant, which "does not use the guiding samples during the policy search, but does include them in the
+supervised initialization", is ``guided=False, pretraining="guiding"``.
 
 Departures, each for a stated reason:
 
@@ -56,7 +61,7 @@ import math
 import time
 from collections.abc import Mapping
 from dataclasses import dataclass, field
-from typing import Any, ClassVar
+from typing import Any, ClassVar, Literal
 
 import numpy as np
 import torch as th
@@ -66,7 +71,6 @@ from stable_baselines3.common.type_aliases import GymEnv
 
 from sb3_gps.algos.base import GuidedPolicySearch, IterationTimes
 from sb3_gps.dynamics.base import Array
-from sb3_gps.policies.feedback import PolicyOnStates
 from sb3_gps.policies.gaussian_mlp import GaussianMlpPolicy
 from sb3_gps.trajopt.controller import LinearGaussianController, StateDiff
 from sb3_gps.trajopt.ilqg import ILQG
@@ -189,7 +193,7 @@ class ISGPS(GuidedPolicySearch):
     :param policy: ``"MlpPolicy"`` or a GaussianMlpPolicy class.
     :param env: a Gymnasium MuJoCo env or id (``None`` only when ``load`` builds the model).
     :param n_samples: guiding samples, rollouts of each guiding distribution per condition, drawn at the
-        start and after every adaptive guiding update (default 5).
+        start and, unless ``adaptive_samples`` is given, after every adaptive guiding update (default 5).
     :param policy_rollouts: samples of the new policy per condition and iteration (default 5).
     :param max_active_samples: non-guiding samples per condition in the objective's subset ``S_k``
         (default 20).
@@ -198,12 +202,17 @@ class ISGPS(GuidedPolicySearch):
     :param w_r_min: lower clamp of ``w_r`` (default 1e-6, the thesis).
     :param w_r_max: upper clamp (default 1e-2, the thesis).
     :param resample_after: consecutive failed iterations before resampling ``pi_theta*`` (default 4).
+    :param adaptive_samples: samples of each re-optimized guiding distribution per iteration with
+        ``adaptive_guiding``; ``None`` (default) means ``n_samples`` (the thesis' adapted variant drew 10).
     :param adaptive_guiding: re-optimize the guiding distributions against ``l - log pi_theta`` each
         iteration (default ``False``: "many domains do not require adaptive samples").
     :param trajopt_iterations: soft iLQG iterations of each adaptive guiding update (default 3).
     :param regularized: include the ``-w_r log Z_t`` regularizer (default ``True``; ``False`` is the ablation).
     :param guided: include the guiding samples in the objective and pretrain on them (default ``True``).
     :param restart_distribution: the restart-distribution ablation (module docstring; default ``False``).
+    :param pretraining: what line 3 fits by maximum likelihood: ``"guiding"`` samples, the single
+        ``"example"`` (each guiding distribution's nominal trajectory) or ``"none"``; ``None`` (default)
+        means ``"guiding"`` if ``guided`` else ``"none"``.
     :param is_iterations: L-BFGS iterations per objective optimization (default 100).
     :param initial_action_std: with ``temperature=None``, the temperature is chosen so that the first guiding
         distribution has this median action standard deviation, as a fraction of half the control range
@@ -230,10 +239,12 @@ class ISGPS(GuidedPolicySearch):
         w_r_max: float = 1e-2,
         resample_after: int = 4,
         adaptive_guiding: bool = False,
+        adaptive_samples: int | None = None,
         trajopt_iterations: int = 3,
         regularized: bool = True,
         guided: bool = True,
         restart_distribution: bool = False,
+        pretraining: Literal["guiding", "example", "none"] | None = None,
         is_iterations: int = 100,
         initial_action_std: float = 0.1,
         temperature: float | None = None,
@@ -255,6 +266,10 @@ class ISGPS(GuidedPolicySearch):
                 "restart_distribution needs guided=True (its restart states come from the guiding samples)"
             )
         self.n_samples = int(n_samples)
+        if adaptive_samples is not None and adaptive_samples < 1:
+            raise ValueError(f"adaptive_samples must be >= 1 or None, got {adaptive_samples}")
+        # Kept as given: a model saved before the setting existed loads with None, i.e. n_samples.
+        self._adaptive_samples = None if adaptive_samples is None else int(adaptive_samples)
         self.policy_rollouts = int(policy_rollouts)
         self.max_active_samples = int(max_active_samples)
         self.max_stored_samples = int(max_stored_samples)
@@ -267,6 +282,11 @@ class ISGPS(GuidedPolicySearch):
         self.regularized = bool(regularized)
         self.guided = bool(guided)
         self.restart_distribution = bool(restart_distribution)
+        if pretraining not in (None, "guiding", "example", "none"):
+            raise ValueError(f"pretraining must be 'guiding', 'example', 'none' or None, got {pretraining!r}")
+        self.pretraining: Literal["guiding", "example", "none"] = (
+            pretraining if pretraining is not None else ("guiding" if guided else "none")
+        )
         self.is_iterations = int(is_iterations)
         self.failures = 0
         self.sample_sets: list[SampleSet] = []
@@ -274,9 +294,14 @@ class ISGPS(GuidedPolicySearch):
         super().__init__(policy, env, temperature=temperature, initial_action_std=initial_action_std, **kwargs)
 
     @property
+    def adaptive_samples(self) -> int:
+        """Samples of each re-optimized guiding distribution per adaptive iteration."""
+        return self.n_samples if self._adaptive_samples is None else self._adaptive_samples
+
+    @property
     def steps_per_iteration(self) -> int:
         """Nominal sample env steps per iteration: the new policy's rollouts (plus adaptive guiding samples)."""
-        per = self.policy_rollouts + (self.n_samples if self.adaptive_guiding else 0)
+        per = self.policy_rollouts + (self.adaptive_samples if self.adaptive_guiding else 0)
         return len(self.conditions) * per * self.horizon
 
     @property
@@ -286,12 +311,6 @@ class ISGPS(GuidedPolicySearch):
         return len(self.conditions) * (self.n_samples + self.policy_rollouts) * self.horizon
 
     # ------------------------------------------------------------------ sample bookkeeping
-    def _step_costs(self, X: Array, U: Array) -> Array:
-        c = np.asarray(self._cost().value(X, U), dtype=np.float64)
-        out = c[..., :-1].copy()
-        out[..., -1] += c[..., -1]
-        return out
-
     def _log_p(self, sampler: Sampler, X: Array, U: Array, obs: Array) -> Array:
         """Per-step action log-densities ``[N, T]`` of samples under one sampler."""
         return sampler.step_log_probs(X, U, obs, self.policy)
@@ -299,7 +318,7 @@ class ISGPS(GuidedPolicySearch):
     def _add_samples(self, c: int, sampler: Sampler, X: Array, U: Array, guiding: bool) -> int:
         """Add trajectories drawn from ``sampler`` to condition ``c``'s set; non-finite ones are dropped."""
         ok = np.all(np.isfinite(X), axis=(1, 2)) & np.all(np.isfinite(U), axis=(1, 2))
-        cost = self._step_costs(X[ok], U[ok]) if ok.any() else np.zeros((0, self.horizon))
+        cost = self.step_costs(X[ok], U[ok]) if ok.any() else np.zeros((0, self.horizon))
         ok_idx = np.flatnonzero(ok)
         finite_cost = np.all(np.isfinite(cost), axis=1)
         keep = ok_idx[finite_cost]
@@ -470,14 +489,8 @@ class ISGPS(GuidedPolicySearch):
     # ------------------------------------------------------------------ rollouts
     def _rollouts(self, theta: Array, starts: Array, n: int) -> tuple[Array, Array]:
         """``n`` stochastic rollouts of ``pi_theta`` from each row of ``starts`` ``[C, nx]``: ``[C, n, ...]``."""
-        dyn, T = self._dyn(), self.horizon
-        pol = self.policy
-        x0 = np.repeat(starts, n, axis=0)
-        noise = self.rng.standard_normal((x0.shape[0], T, dyn.nu))
-        X, U = _with_parameters(pol, theta, lambda: dyn.rollout_feedback(x0, PolicyOnStates(pol, dyn, T), noise))
-        self._pending_steps += x0.shape[0] * T
-        C = starts.shape[0]
-        return np.asarray(X).reshape(C, n, T + 1, -1), np.asarray(U).reshape(C, n, T, -1)
+        rollouts: tuple[Array, Array] = _with_parameters(self.policy, theta, lambda: self._policy_rollouts(starts, n))
+        return rollouts
 
     def _restart_states(self) -> Array:
         """Per condition, one state along a random guiding sample at a random time (restart ablation)."""
@@ -506,10 +519,20 @@ class ISGPS(GuidedPolicySearch):
         guiding_X = np.concatenate([s.X[s.guiding] for s in self.sample_sets])
         self._set_input_normalization(guiding_X[:, : self.horizon])
         theta = self.policy.get_numpy()
-        if self.guided:
+        if self.pretraining == "guiding":
             obs = np.concatenate([s.obs[s.guiding].reshape(-1, s.obs.shape[-1]) for s in self.sample_sets])
             U = np.concatenate([s.U[s.guiding].reshape(-1, dyn.nu) for s in self.sample_sets])
             theta = self._max_likelihood(theta, obs, U)  # line 3
+        elif self.pretraining == "example":
+            T = self.horizon
+            obs = np.concatenate([dyn.obs(q.X_ref[:T]) for q in self.controllers])
+            U = np.concatenate([q.U_ref for q in self.controllers])
+            # One noiseless trajectory says nothing about the noise, and its likelihood grows without bound as
+            # the std shrinks: keep the mean's fit and give the policy the guiding distributions' action noise.
+            self.policy.set_from_numpy(self._max_likelihood(theta, obs, U))
+            var = np.mean([np.diagonal(q.cov, axis1=1, axis2=2).mean(axis=0) for q in self.controllers], axis=0)
+            self.policy.set_action_std(np.sqrt(var))
+            theta = self.policy.get_numpy()
         self.best_theta = theta
         self.policy.set_from_numpy(theta)
         self._add_policy_samples(theta)  # line 4
@@ -537,7 +560,7 @@ class ISGPS(GuidedPolicySearch):
                     logger.warning("ISGPS: no adaptive guiding distribution for condition %d; kept the old one", c)
                     continue
                 self.controllers[c] = res.controller
-                X, U = self._sample(res.controller, x0, self.n_samples)
+                X, U = self._sample(res.controller, x0, self.adaptive_samples)
                 self._add_samples(c, GuidingSampler(res.controller), X, U, guiding=True)
         finally:
             pol.set_from_numpy(self.best_theta if self.best_theta is not None else theta)

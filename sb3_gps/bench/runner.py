@@ -80,7 +80,7 @@ def plan_runs(
     train_on_gps_cost: bool = False,
     progress: bool = False,
 ) -> list[RunSpec]:
-    """The runs of a suite, in order env, algo, seed.
+    """The runs of a suite, in order env, algo, sweep point (``Suite.hidden_sweep``), seed.
 
     :param suite: the suite.
     :param out: the benchmark's root directory.
@@ -105,6 +105,8 @@ def plan_runs(
             budget.max_iterations,
             ", ".join(tiny),
         )
+    # The sweep axis: one (settings, label suffix) per point, or the suite's settings alone.
+    points = [(replace(suite.gps, hidden=(h,)), f"h{h}") for h in suite.hidden_sweep] or [(suite.gps, "")]
     return [
         RunSpec(
             suite=suite.name,
@@ -113,13 +115,15 @@ def plan_runs(
             seed=seed,
             budget=budget,
             evaluation=suite.evaluation,
-            gps=suite.gps,
+            gps=gps,
             train_on_gps_cost=train_on_gps_cost and ALGORITHMS[algo].family == "sb3",
             out=Path(out),
             progress=progress,
+            variant=variant,
         )
         for env in (tuple(envs) if envs else suite.envs)
         for algo in algos
+        for gps, variant in points
         for seed in range(suite.seeds if seeds is None else seeds)
     ]
 
@@ -150,8 +154,10 @@ def execute_run(spec: RunSpec) -> dict[str, Any]:
             )
         return {**done, "skipped": True}
     import torch as th
+    from stable_baselines3.common.callbacks import BaseCallback
 
     from sb3_gps.bench.callbacks import BenchCallback, EvalWriters
+    from sb3_gps.callbacks import KeepBestPolicy
 
     run_dir = spec.run_dir
     if run_dir.exists():
@@ -171,7 +177,17 @@ def execute_run(spec: RunSpec) -> dict[str, Any]:
         total = UNBOUNDED_TIMESTEPS
         if algo.family == "sb3" and spec.budget.sim_steps is not None:
             total = spec.budget.sim_steps  # model-free: simulated steps are env steps
-        model.learn(total, callback=cb, tb_log_name="train")
+        callbacks: list[BaseCallback] = [cb]
+        keep: KeepBestPolicy | None = None
+        if spec.evaluation.keep_best_seeds:
+            keep = KeepBestPolicy(
+                spec.env_id,
+                seeds=spec.evaluation.keep_best_seeds,
+                max_steps=spec.evaluation.max_steps,
+                min_interval_s=spec.evaluation.keep_best_every_seconds,
+            )
+            callbacks.insert(0, keep)
+        model.learn(total, callback=callbacks, tb_log_name="train")
         train_s = cb.elapsed()  # periodic evaluations excluded, as in the budget
         if cb.stopped_by is None:
             cb.stopped_by = "total_timesteps"
@@ -180,10 +196,23 @@ def execute_run(spec: RunSpec) -> dict[str, Any]:
         venv = model.get_env()
         if venv is not None and hasattr(venv, "obs_rms"):
             venv.save(str(run_dir / "vecnormalize.pkl"))  # type: ignore[attr-defined]
+        from sb3_gps.bench.evaluation import (
+            env_steps,
+            evaluate_training_start,
+            iterations,
+            model_predictor,
+            sim_steps,
+        )
+
         extra: dict[str, Any] = {}
         if algo.family == "gps":
-            extra["guiding_cost"] = float(np.mean(model.nominal_trajectory_costs()))  # type: ignore[attr-defined]
-        from sb3_gps.bench.evaluation import env_steps, iterations, sim_steps
+            guiding = model.nominal_trajectory_costs()  # type: ignore[attr-defined]
+            if guiding:  # the baselines without trajectory distributions have none
+                extra["guiding_cost"] = float(np.mean(guiding))
+        if spec.evaluation.training_start_samples > 0:
+            extra["training_start"] = evaluate_training_start(
+                model_predictor(model), spec.env_id, spec.evaluation
+            ).to_dict()
 
         result = {
             "version": RESULT_VERSION,
@@ -196,6 +225,11 @@ def execute_run(spec: RunSpec) -> dict[str, Any]:
             "sim_steps": sim_steps(model),
             "iterations": iterations(model, cb.rollouts),
             "final": final.to_dict(),
+            "policy_kept": (
+                {"rule": "last"}
+                if keep is None
+                else {"rule": "best", "position": keep.best_iteration, "selection_return": keep.best_return}
+            ),
             "history": [asdict(p) for p in cb.history],
             "extra": extra,
             "host": platform.node(),
