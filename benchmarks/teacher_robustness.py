@@ -62,6 +62,12 @@ def run_seed(env_id: str, seed: int, steps: int, sigma: float, teacher: Any) -> 
         healthy += 1
         if truncated:
             break
+        if (t + 1) % 100 == 0:
+            print(
+                f"  seed {seed} step {t + 1}: v_x {np.mean(vx[-100:]):.2f} m/s, "
+                f"{(t + 1) / (time.perf_counter() - t1):.2f} states/s",
+                flush=True,
+            )
     label_wall = time.perf_counter() - t1
     env.close()
     tm = teacher.timings
