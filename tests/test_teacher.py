@@ -14,7 +14,7 @@ from sb3_gps.dynamics.analytic import LinearDynamics
 from sb3_gps.dynamics.base import Array
 from sb3_gps.trajopt.ilqg import ILQGSettings
 from sb3_gps.trajopt.policy_kl import PolicyKLPenalty
-from sb3_gps.trajopt.teacher import ReplanningTeacher, TeacherSettings
+from sb3_gps.trajopt.teacher import ReplanningTeacher, TeacherSettings, guiding_penalty
 
 NX, NU = 4, 2
 
@@ -138,9 +138,7 @@ def test_policy_penalty_enters_the_window_cost():
     def mean_and_jacobian(X: Array) -> tuple[Array, Array]:
         return mean(X), np.broadcast_to(M, (X.shape[0], NU, NX)).copy()
 
-    penalty = PolicyKLPenalty(
-        lam * np.ones(H), np.broadcast_to(P, (H, NU, NU)), mean, mean_and_jacobian, teacher.dynamics.state_add
-    )
+    penalty = guiding_penalty(lam, P, mean, mean_and_jacobian, teacher.dynamics.state_add, H)
     # lam/2 (u - M x - m)^T P (u - M x - m) in z = [x; u]: quadratic block and linear term.
     E = np.hstack([-M, np.eye(NU)])
     C = _block(Q, R) + lam * E.T @ P @ E

@@ -8,7 +8,13 @@ from sb3_gps.trajopt.ilqg import ILQG, ILQGIteration, ILQGResult, ILQGSettings, 
 from sb3_gps.trajopt.line_search import LineSearchResult, line_search
 from sb3_gps.trajopt.mpc import MPC, MPCPolicy, MPCResult
 from sb3_gps.trajopt.policy_kl import PolicyKLPenalty, gaussian_kl
-from sb3_gps.trajopt.teacher import ReplanningTeacher, TeacherLabel, TeacherSettings, TeacherTimings
+from sb3_gps.trajopt.teacher import (
+    ReplanningTeacher,
+    TeacherLabel,
+    TeacherSettings,
+    TeacherTimings,
+    guiding_penalty,
+)
 
 __all__ = [
     "ILQG",
@@ -34,6 +40,7 @@ __all__ = [
     "box_qp",
     "covariance_pass",
     "gaussian_kl",
+    "guiding_penalty",
     "line_search",
     "solve_covariance_care",
 ]

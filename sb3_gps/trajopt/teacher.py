@@ -40,9 +40,11 @@ from sb3_gps.costs.base import Cost, CostDerivatives
 from sb3_gps.dynamics.base import Array, Dynamics
 from sb3_gps.trajopt.backward_pass import symmetrize
 from sb3_gps.trajopt.ilqg import ILQG, ILQGResult, ILQGSettings
+from sb3_gps.trajopt.policy_kl import PolicyKLPenalty, PolicyMean, PolicyMeanJacobian, StateAdd
 
 __all__ = [
     "GuidingPenalty",
+    "guiding_penalty",
     "ReplanningTeacher",
     "TeacherLabel",
     "TeacherSettings",
@@ -79,6 +81,37 @@ class GuidingPenalty(Protocol):
     def value(self, X: Array, U: Array) -> Array:
         """Per-step values, batched."""
         ...
+
+
+def guiding_penalty(
+    lam: float,
+    policy_precision: ArrayLike,
+    mean: PolicyMean,
+    mean_and_jacobian: PolicyMeanJacobian,
+    state_add: StateAdd,
+    horizon: int,
+) -> PolicyKLPenalty:
+    """The adaptive guiding term ``-lambda log pi_theta(u | x)`` (thesis §5.2) of a Gaussian policy, up to a
+    constant, for every step of a window: ``lambda / 2 (u - mu_pi(x))^T Sigma_pi^{-1} (u - mu_pi(x))``.
+
+    :param lam: the weight ``lambda >= 0`` (the caller's dual variable).
+    :param policy_precision: ``Sigma_pi^{-1}`` ``[nu, nu]`` (state-independent policy covariance).
+    :param mean: the policy mean at a batch of states, ``X[..., nx] -> [..., nu]``.
+    :param mean_and_jacobian: the mean and its tangent-space Jacobian at a flat batch of states.
+    :param state_add: the dynamics' ``x ⊕ dx``.
+    :param horizon: the teacher's window ``H``.
+    :return: the penalty, to pass as ``policy_penalty`` to :meth:`ReplanningTeacher.label`.
+    :raises ValueError: on a negative or non-finite ``lam`` or a precision that is not ``[nu, nu]``.
+    """
+    P = np.asarray(policy_precision, dtype=np.float64)
+    if P.ndim != 2 or P.shape[0] != P.shape[1]:
+        raise ValueError(f"policy_precision must have shape [nu, nu], got {P.shape}")
+    if not (math.isfinite(lam) and lam >= 0.0):
+        raise ValueError(f"lam must be finite and >= 0, got {lam}")
+    return PolicyKLPenalty(
+        np.full(int(horizon), float(lam)), np.broadcast_to(P, (int(horizon),) + P.shape), mean, mean_and_jacobian,
+        state_add,
+    )
 
 
 @dataclass(frozen=True)
