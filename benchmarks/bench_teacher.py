@@ -83,6 +83,7 @@ def main() -> None:
     p.add_argument("--replan-every", type=int, default=2)
     p.add_argument("--tol", type=float, default=1e-3)
     p.add_argument("--initial-iterations", type=int, default=30)
+    p.add_argument("--fd-fresh-steps", type=int, default=None, help="TeacherSettings.fd_fresh_steps")
     p.add_argument("--out", type=Path, default=None)
     args = p.parse_args()
 
@@ -93,6 +94,7 @@ def main() -> None:
     new = TeacherSettings(
         horizon=args.horizon, iterations_per_replan=args.iterations, replan_every=args.replan_every,
         initial_iterations=args.initial_iterations, ilqg_settings=ILQGSettings(tol_rel_cost=args.tol),
+        fd_fresh_steps=args.fd_fresh_steps,
     )
     lanes = {
         name: Lane(args.env, ReplanningTeacher.for_env(args.env, s, n_threads=args.threads), args.seed, args.sigma)

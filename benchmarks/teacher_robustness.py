@@ -129,6 +129,7 @@ def main() -> None:
         "--cost", nargs="*", default=[], metavar="NAME=VALUE",
         help="LocomotionCost.for_env overrides, e.g. target_velocity=2",
     )
+    p.add_argument("--fd-fresh-steps", type=int, default=None, help="TeacherSettings.fd_fresh_steps")
     p.add_argument("--out", type=Path, default=None)
     args = p.parse_args()
     logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(name)s: %(message)s")
@@ -141,6 +142,7 @@ def main() -> None:
         initial_iterations=args.initial_iterations,
         ilqg_settings=ILQGSettings(tol_rel_cost=args.tol),
         final_linearization=args.final_linearization,
+        fd_fresh_steps=args.fd_fresh_steps,
     )
     teacher = ReplanningTeacher.for_env(args.env, settings, n_threads=args.threads, **overrides)
     config = {
@@ -155,6 +157,7 @@ def main() -> None:
             "initial_iterations": settings.initial_iterations,
             "tol_rel_cost": args.tol,
             "final_linearization": settings.final_linearization,
+            "fd_fresh_steps": settings.fd_fresh_steps,
         },
         "cost": repr(teacher.cost),
         "cost_overrides": overrides,

@@ -274,6 +274,7 @@ def test_argument_errors():
         ({"horizon": 4, "replan_every": 5}, "exceeds the horizon"),
         ({"temperature": 0.0}, "temperature"),
         ({"temperature": float("nan")}, "temperature"),
+        ({"horizon": 5, "fd_fresh_steps": 6}, "fd_fresh_steps"),
     ],
 )
 def test_settings_validation(kwargs, match):
@@ -294,3 +295,56 @@ def test_for_env_builds_a_mujoco_teacher_that_labels():
     assert np.all(lab.mean >= lo) and np.all(lab.mean <= hi)
     with pytest.raises(ValueError, match="not both"):
         ReplanningTeacher.for_env("Hopper-v5", cost=teacher.cost, target_velocity=1.0)
+
+
+class _CountingDynamics(LinearDynamics):
+    """Linear dynamics that count the steps they were asked to linearize."""
+
+    rows = 0
+
+    def linearize(self, X: Array, U: Array, eps: float = 1e-6, centered: bool = False) -> tuple[Array, Array]:
+        self.rows += np.asarray(U).shape[0]
+        return super().linearize(X, U, eps, centered)
+
+
+def test_tail_jacobian_reuse_gives_exact_lq_labels_with_fewer_linearized_steps():
+    A, B, Q, R, Qf = _system()
+    H, r, F = 12, 3, 4
+    teachers = {}
+    for fresh in (None, F):
+        dyn = _CountingDynamics(A, B)
+        base, _ = _lq_teacher(H, r, dyn=dyn)
+        teachers[fresh] = ReplanningTeacher(
+            dyn, base.cost, TeacherSettings(**{**base.settings.__dict__, "fd_fresh_steps": fresh})
+        )
+    rng = np.random.default_rng(3)
+    x = rng.standard_normal(NX)
+    for teacher in teachers.values():
+        teacher.reset(x)
+    for t in range(9):
+        full, reused = teachers[None].label(t, x), teachers[F].label(t, x)
+        # Linear dynamics: old Jacobians are the exact ones, so reuse must not change the labels.
+        np.testing.assert_allclose(reused.mean, full.mean, atol=1e-10)
+        np.testing.assert_allclose(reused.precision, full.precision, rtol=1e-10)
+        x = A @ x + B @ full.mean + 0.2 * rng.standard_normal(NX)
+    rows_full = teachers[None].dynamics.rows  # type: ignore[attr-defined]
+    rows_reused = teachers[F].dynamics.rows  # type: ignore[attr-defined]
+    # After the first window, each expansion linearizes the head F and the r new tail steps only.
+    assert rows_reused < 0.75 * rows_full
+
+
+def test_jacobian_cache_serves_old_steps_and_refreshes_the_head():
+    A, B, *_ = _system()
+    inner = _CountingDynamics(A, B)
+    from sb3_gps.trajopt.teacher import WindowJacobianCache
+
+    cache = WindowJacobianCache(inner, fresh_steps=2)
+    X, U = np.zeros((7, NX)), np.zeros((6, NU))
+    cache.linearize(X, U)
+    assert inner.rows == 6
+    cache.window_start = 3
+    A_c, B_c = cache.linearize(X, U)
+    # Head (2 steps) plus global steps 6..8, never linearized before.
+    assert inner.rows == 6 + 2 + 3 and cache.reused_rows == 1
+    np.testing.assert_array_equal(A_c, np.broadcast_to(A, A_c.shape))
+    np.testing.assert_array_equal(B_c, np.broadcast_to(B, B_c.shape))

@@ -44,6 +44,7 @@ from sb3_gps.trajopt.policy_kl import PolicyKLPenalty, PolicyMean, PolicyMeanJac
 
 __all__ = [
     "GuidingPenalty",
+    "WindowJacobianCache",
     "guiding_penalty",
     "ReplanningTeacher",
     "TeacherLabel",
@@ -133,6 +134,12 @@ class TeacherSettings:
     :param final_linearization: linearize once more at each replanning's final trajectory and take the
         gains and ``Q_uu`` from a backward pass there (``ILQG.solve(..., compute_controller=True)``); the
         default ``False`` uses the last iteration's backward pass, saving one linearization per replanning.
+    :param fd_fresh_steps: ``None`` (default) linearizes every step of every window. An integer ``F``
+        linearizes only the window's first ``F`` steps afresh and, for later steps, reuses the Jacobians last
+        computed for the same global step by an earlier linearization (a window's new last steps, never
+        linearized before, are computed too). The window's head, which the label comes from, is always
+        exact; the tail's Jacobians are up to ``(H - F) / r`` replannings old. A departure from MuJoCo MPC's
+        iLQG, for speed; the line search still rolls out the true dynamics.
     :raises ValueError: if a constant is out of range.
     """
 
@@ -143,8 +150,14 @@ class TeacherSettings:
     temperature: float = 1.0
     ilqg_settings: ILQGSettings = field(default_factory=_window_ilqg_settings)
     final_linearization: bool = False
+    fd_fresh_steps: int | None = None
 
     def __post_init__(self) -> None:
+        if self.fd_fresh_steps is not None:
+            f = self.fd_fresh_steps
+            if isinstance(f, bool) or int(f) != f or not 1 <= f <= self.horizon:
+                raise ValueError(f"TeacherSettings.fd_fresh_steps must be None or in [1, horizon], got {f!r}")
+            object.__setattr__(self, "fd_fresh_steps", int(f))
         for name in ("horizon", "iterations_per_replan", "replan_every", "initial_iterations"):
             value = getattr(self, name)
             if isinstance(value, bool) or int(value) != value or value < 1:
@@ -242,6 +255,104 @@ class _Plan:
     Quu: Array
 
 
+class WindowJacobianCache:
+    """A :class:`~sb3_gps.dynamics.base.Dynamics` that linearizes only a window's head afresh (see
+    :attr:`TeacherSettings.fd_fresh_steps`) and delegates everything else to the wrapped dynamics.
+
+    :param dynamics: the wrapped dynamics.
+    :param fresh_steps: steps at the start of every window that are always linearized.
+    """
+
+    def __init__(self, dynamics: Dynamics, fresh_steps: int) -> None:
+        self.inner = dynamics
+        self.fresh_steps = int(fresh_steps)
+        #: Global step at which the window being planned starts; the teacher sets it before each solve.
+        self.window_start = 0
+        self._A: dict[int, Array] = {}
+        self._B: dict[int, Array] = {}
+        #: Steps linearized by the wrapped dynamics, and steps served from the cache, so far.
+        self.fresh_rows = 0
+        self.reused_rows = 0
+
+    def clear(self) -> None:
+        """Forget every cached Jacobian (a new rollout)."""
+        self._A.clear()
+        self._B.clear()
+
+    @property
+    def nx(self) -> int:
+        """The wrapped dynamics' ``nx``."""
+        return self.inner.nx
+
+    @property
+    def ndx(self) -> int:
+        """The wrapped dynamics' ``ndx``."""
+        return self.inner.ndx
+
+    @property
+    def nu(self) -> int:
+        """The wrapped dynamics' ``nu``."""
+        return self.inner.nu
+
+    @property
+    def control_bounds(self) -> tuple[Array, Array] | None:
+        """The wrapped dynamics' control bounds."""
+        return self.inner.control_bounds
+
+    def step(self, x: Array, u: Array) -> Array:
+        """The wrapped dynamics' ``step``."""
+        return self.inner.step(x, u)
+
+    def rollout(self, x0: Array, U: Array) -> Array:
+        """The wrapped dynamics' ``rollout``."""
+        return self.inner.rollout(x0, U)
+
+    def rollout_feedback(self, x0: Array, policy: Any, noise: Array | None = None) -> tuple[Array, Array]:
+        """The wrapped dynamics' ``rollout_feedback``."""
+        return self.inner.rollout_feedback(x0, policy, noise)
+
+    def state_diff(self, x_ref: Array, x: Array) -> Array:
+        """The wrapped dynamics' ``state_diff``."""
+        return self.inner.state_diff(x_ref, x)
+
+    def state_add(self, x: Array, dx: Array) -> Array:
+        """The wrapped dynamics' ``state_add``."""
+        return self.inner.state_add(x, dx)
+
+    def linearize(self, X: Array, U: Array, eps: float = 1e-6, centered: bool = False) -> tuple[Array, Array]:
+        """Jacobians along the window ``X[T(+1)], U[T]`` that starts at :attr:`window_start`: the head and
+        never-linearized steps from the wrapped dynamics, the rest from the cache.
+
+        :param X: states ``[T + 1, nx]`` or ``[T, nx]``.
+        :param U: controls ``[T, nu]``.
+        :param eps: finite-difference step, passed on.
+        :param centered: central differences, passed on.
+        :return: ``A[T, ndx, ndx]``, ``B[T, ndx, nu]``.
+        """
+        U = np.asarray(U, dtype=np.float64)
+        X = np.asarray(X, dtype=np.float64)
+        T = U.shape[0]
+        s = self.window_start
+        for old in [g for g in self._A if g < s]:
+            del self._A[old], self._B[old]
+        fresh = [j for j in range(T) if j < self.fresh_steps or (s + j) not in self._A]
+        A = np.empty((T, self.ndx, self.ndx))
+        B = np.empty((T, self.ndx, self.nu))
+        if fresh:
+            idx = np.asarray(fresh)
+            A_f, B_f = self.inner.linearize(X[idx], U[idx], eps=eps, centered=centered)
+            A[idx], B[idx] = A_f, B_f
+            for j in fresh:
+                self._A[s + j], self._B[s + j] = A[j].copy(), B[j].copy()
+        recomputed = set(fresh)
+        for j in range(T):
+            if j not in recomputed:
+                A[j], B[j] = self._A[s + j], self._B[s + j]
+        self.fresh_rows += len(fresh)
+        self.reused_rows += T - len(fresh)
+        return A, B
+
+
 class ReplanningTeacher:
     """Soft iLQG replanned along a rollout (see the module docstring).
 
@@ -262,7 +373,10 @@ class ReplanningTeacher:
         self.dynamics = dynamics
         self.cost = cost
         self.settings = settings
-        self._ilqg = ILQG(dynamics, cost, settings.ilqg_settings, temperature=settings.temperature)
+        fresh = settings.fd_fresh_steps
+        self._cache = None if fresh is None else WindowJacobianCache(dynamics, fresh)
+        planning_dynamics: Dynamics = dynamics if self._cache is None else self._cache
+        self._ilqg = ILQG(planning_dynamics, cost, settings.ilqg_settings, temperature=settings.temperature)
         self._plan: _Plan | None = None
         self._last_t = -1
         self._timings = TeacherTimings()
@@ -367,8 +481,13 @@ class ReplanningTeacher:
         return np.concatenate([U0[:H], pad], axis=0)
 
     # ------------------------------------------------------------------ planning
-    def _solve(self, x: Array, U_guess: Array, iterations: int, penalty: GuidingPenalty | None) -> ILQGResult | None:
-        """One window's iLQG solve, or ``None`` if it could not even start (non-finite warm start)."""
+    def _solve(
+        self, t: int, x: Array, U_guess: Array, iterations: int, penalty: GuidingPenalty | None
+    ) -> ILQGResult | None:
+        """The iLQG solve of the window starting at step ``t``, or ``None`` if it could not even start
+        (non-finite warm start)."""
+        if self._cache is not None:
+            self._cache.window_start = t
         try:
             return self._ilqg.solve(
                 x,
@@ -442,7 +561,9 @@ class ReplanningTeacher:
         bounds = self.dynamics.control_bounds
         if bounds is not None:
             guess = np.clip(guess, bounds[0], bounds[1])
-        res = self._solve(x, guess, self.settings.initial_iterations, penalty)
+        if self._cache is not None:
+            self._cache.clear()
+        res = self._solve(0, x, guess, self.settings.initial_iterations, penalty)
         plan = self._accept(res, 0)
         if plan is None:
             logger.warning("ReplanningTeacher: the first window failed; acting open loop on the initial guess")
@@ -461,7 +582,7 @@ class ReplanningTeacher:
         old = self._require_plan()
         shift = min(t - old.start, self.settings.horizon)
         guess = np.concatenate([old.U[shift:], np.repeat(old.U[-1:], shift, axis=0)], axis=0)
-        res = self._solve(x, guess, self.settings.iterations_per_replan, penalty)
+        res = self._solve(t, x, guess, self.settings.iterations_per_replan, penalty)
         self._record(res)
         self._timings.replans += 1
         plan = self._accept(res, t)
