@@ -69,6 +69,10 @@ def run_seed(env_id: str, seed: int, steps: int, sigma: float, teacher: Any) -> 
                 flush=True,
             )
     label_wall = time.perf_counter() - t1
+    # Why an episode ended: the env's health check reads qpos[1] (height) and qpos[2] (pitch) on the planar
+    # walkers, and every entry of state_vector()[2:] on Hopper.
+    final = {"height": float(d.qpos[1]), "pitch": float(d.qpos[2]), "max_abs_state": float(np.max(np.abs(
+        np.concatenate([d.qpos[2:], d.qvel]))))}
     env.close()
     tm = teacher.timings
     per = tm.per_replan()
@@ -78,6 +82,8 @@ def run_seed(env_id: str, seed: int, steps: int, sigma: float, teacher: Any) -> 
         "healthy": bool(healthy >= steps),
         "v_x": float(np.mean(vx)) if vx else 0.0,
         "stock_return": ret,
+        "terminated": bool(terminated),
+        "final_state": final,
         "labelled_states": tm.steps,
         "states_per_second": tm.steps / label_wall if label_wall > 0 else float("nan"),
         "initial_plan_s": initial_s,
@@ -172,7 +178,8 @@ def main() -> None:
             f"{args.env} seed {seed}: healthy {row['healthy_steps']}/{args.steps}, v_x {row['v_x']:.2f} m/s, "
             f"return {row['stock_return']:.0f}, {row['states_per_second']:.1f} states/s, "
             f"per replan FD {pr['fd']:.3f} s, backward {pr['backward']:.3f} s, line search "
-            f"{pr['line_search']:.3f} s, other {pr['other']:.3f} s, fallbacks {row['fallbacks']}",
+            f"{pr['line_search']:.3f} s, other {pr['other']:.3f} s, fallbacks {row['fallbacks']}; final state "
+            f"{row['final_state']}",
             flush=True,
         )
         if args.out is not None:
