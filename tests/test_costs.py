@@ -600,3 +600,22 @@ def test_qpos_tangent_indices() -> None:
     np.testing.assert_array_equal(hum[:7], [0, 1, 2, -1, -1, -1, -1])
     np.testing.assert_array_equal(hum[7:], np.arange(6, 23))
     np.testing.assert_array_equal(qpos_tangent_indices(env_model("Hopper-v5")), np.arange(6))
+
+
+@pytest.mark.parametrize("env_id", ["Hopper-v5", "Walker2d-v5"])
+def test_overspeed_penalty_matches_finite_differences_and_formula(env_id: str) -> None:
+    model = env_model(env_id)
+    v_max, w_o = 1.4, 7.0
+    cost = LocomotionCost.for_env(model, max_velocity=v_max, overspeed_weight=w_o, final_weight=2.0)
+    plain = LocomotionCost.for_env(model, final_weight=2.0)
+    rng = np.random.default_rng(5)
+    X, U = mujoco_trajectory(model, rng, 2)
+    # Over the limit on steps 0 and 2 (away from the kink), under it on step 1.
+    X[:, model.nq] = [v_max + 0.8, v_max - 0.5, v_max + 0.3]
+    ndx = 2 * model.nv + model.na
+    assert_derivatives_match(cost, X, U, ndx, mujoco_plus(model))
+    over = np.maximum(X[:, model.nq] - v_max, 0.0) ** 2 * w_o
+    over[-1] *= 2.0
+    np.testing.assert_allclose(cost.value(X, U) - plain.value(X, U), over, rtol=1e-12, atol=1e-12)
+    with pytest.raises(ValueError, match="needs max_velocity"):
+        LocomotionCost(nq=3, nv=3, nu=1, velocity_index=0, target_velocity=1.0, overspeed_weight=1.0)

@@ -212,7 +212,7 @@ class LocomotionCost(BaseCost):
     Per-state cost ``s(x)``::
 
         s(x) = w_v (qvel[v] - v*)^2 + w_h (qpos[h] - h*)^2 + sum_posture w_i (qpos[i] - q_i*)^2
-               + sum_barriers b_k(qpos[k]) + w_up (1 - up_z)
+               + sum_barriers b_k(qpos[k]) + w_up (1 - up_z) + w_o max(0, qvel[v] - v_max)^2
 
     where ``up_z`` is the world-z component of the free-joint body's up-vector (1 when upright). The
     running cost is ``l_t = s(x_t) + sum_j w_u[j] u_t[j]^2`` and the final cost ``l_T = final_weight *
@@ -242,6 +242,10 @@ class LocomotionCost(BaseCost):
         ``jnt_qposadr + 3``).
     :param upright_tangent_index: tangent index of its first rotational dof (a free joint's
         ``jnt_dofadr + 3``); rotations are local, i.e. ``q ⊕ e = q ⊗ exp(e)`` as in ``mj_integratePos``.
+    :param max_velocity: ``v_max``, the forward velocity above which the one-sided over-speed penalty starts,
+        or ``None`` for none. A short-window planner can buy its velocity term down by leaning into a faster
+        gait than it can hold (Hopper-v5 ran from 1.3 up to 2.5 m/s and fell, measured); this caps it.
+    :param overspeed_weight: ``w_o`` (needs ``max_velocity``).
     :param final_weight: scale of the final-state term.
     :param qpos_tangent_index: for every qpos entry its tangent index or ``-1`` (see
         :func:`qpos_tangent_indices`); ``None`` means the identity, valid when ``nq == nv`` and all
@@ -268,6 +272,8 @@ class LocomotionCost(BaseCost):
         upright_weight: float = 0.0,
         upright_quat_index: int | None = None,
         upright_tangent_index: int | None = None,
+        max_velocity: float | None = None,
+        overspeed_weight: float = 0.0,
         final_weight: float = 1.0,
         qpos_tangent_index: Sequence[int] | NDArray[np.int64] | None = None,
     ) -> None:
@@ -372,6 +378,10 @@ class LocomotionCost(BaseCost):
             raise ValueError(f"control_weight must be a non-negative scalar or have {nu} entries, got {w_u}")
         self._w_u = w_u
         self._final_weight = _check_finite("final_weight", final_weight)
+        self._overspeed_weight = _check_finite("overspeed_weight", overspeed_weight)
+        if self._overspeed_weight > 0.0 and max_velocity is None:
+            raise ValueError("overspeed_weight > 0 needs max_velocity")
+        self._max_velocity = None if max_velocity is None else _check_finite("max_velocity", max_velocity, False)
 
         self._velocity_index = int(velocity_index)
         self._target_velocity = float(target_velocity)
@@ -448,6 +458,16 @@ class LocomotionCost(BaseCost):
         return self._upright_weight
 
     @property
+    def max_velocity(self) -> float | None:
+        """``v_max`` of the over-speed penalty, or ``None``."""
+        return self._max_velocity
+
+    @property
+    def overspeed_weight(self) -> float:
+        """``w_o``."""
+        return self._overspeed_weight
+
+    @property
     def final_weight(self) -> float:
         """Scale of the final-state term."""
         return self._final_weight
@@ -475,6 +495,9 @@ class LocomotionCost(BaseCost):
             s = s + (hi * hi + lo * lo) @ self._bar_w
         if self._upright_q is not None:
             s = s + self._upright_weight * (1.0 - self._upright_axis(X)[..., 2])
+        if self._max_velocity is not None and self._overspeed_weight > 0.0:
+            over = np.maximum(X[..., self._nq + self._velocity_index] - self._max_velocity, 0.0)
+            s = s + self._overspeed_weight * over * over
         return np.asarray(s)
 
     def value(self, X: Array, U: Array) -> Array:
@@ -529,6 +552,13 @@ class LocomotionCost(BaseCost):
             ez = np.array([0.0, 0.0, 1.0])
             sym = 0.5 * (a[:, :, None] * ez[None, None, :] + ez[None, :, None] * a[:, None, :])
             lxx[:, r, r] += w * (a[:, 2, None, None] * np.eye(3) - sym)
+        if self._max_velocity is not None and self._overspeed_weight > 0.0:
+            # One-sided squared hinge on the forward velocity (a tangent coordinate): exact derivatives
+            # away from its kink.
+            iv = self._nv + self._velocity_index
+            over = np.maximum(Xa[:, self._nq + self._velocity_index] - self._max_velocity, 0.0)
+            lx[:, iv] += 2.0 * self._overspeed_weight * over
+            lxx[:, iv, iv] += 2.0 * self._overspeed_weight * (over > 0.0)
         lx[T] *= self._final_weight
         lxx[T] *= self._final_weight
         return CostDerivatives(
@@ -544,7 +574,8 @@ class LocomotionCost(BaseCost):
         return (
             f"LocomotionCost(v*={self._target_velocity}, w_v={self._velocity_weight}, "
             f"h*={self._target_height}, w_h={self._height_weight}, posture={len(self._posture)}, "
-            f"barriers={len(self._barriers)}, w_up={self._upright_weight}, final={self._final_weight})"
+            f"barriers={len(self._barriers)}, w_up={self._upright_weight}, v_max={self._max_velocity}, "
+            f"w_o={self._overspeed_weight}, final={self._final_weight})"
         )
 
     # ------------------------------------------------------------------ env defaults
@@ -561,6 +592,8 @@ class LocomotionCost(BaseCost):
         posture_weight: float | None = None,
         barrier_weight: float | None = None,
         upright_weight: float | None = None,
+        max_velocity: float | None = None,
+        overspeed_weight: float | None = None,
         final_weight: float | None = None,
     ) -> LocomotionCost:
         """The default locomotion cost for Swimmer, Hopper, Walker2d, HalfCheetah or Humanoid (v5).
@@ -609,6 +642,8 @@ class LocomotionCost(BaseCost):
         :param posture_weight: overrides the torso-pitch posture weight (planar walkers).
         :param barrier_weight: overrides every barrier's weight (0 removes the barriers).
         :param upright_weight: overrides ``w_up`` (Humanoid).
+        :param max_velocity: ``v_max`` of the over-speed penalty (default ``None``: no penalty).
+        :param overspeed_weight: ``w_o`` of the over-speed penalty (default 10 when ``max_velocity`` is given).
         :param final_weight: overrides the final-state scale.
         :return: the cost.
         :raises ValueError: if the model is not one of the supported envs.
@@ -702,6 +737,8 @@ class LocomotionCost(BaseCost):
             upright_weight=w_up,
             upright_quat_index=quat_index,
             upright_tangent_index=tangent_index,
+            max_velocity=max_velocity,
+            overspeed_weight=pick(overspeed_weight, 10.0) if max_velocity is not None else 0.0,
             final_weight=pick(final_weight, 1.0),
             qpos_tangent_index=q2t,
         )
