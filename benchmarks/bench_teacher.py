@@ -81,7 +81,7 @@ def main() -> None:
     p.add_argument("--horizon", type=int, default=80)
     p.add_argument("--iterations", type=int, default=1)
     p.add_argument("--replan-every", type=int, default=2)
-    p.add_argument("--tol", type=float, default=1e-3)
+    p.add_argument("--tol", type=float, default=1e-2)
     p.add_argument("--initial-iterations", type=int, default=30)
     p.add_argument("--fd-fresh-steps", type=int, default=None, help="TeacherSettings.fd_fresh_steps")
     p.add_argument("--out", type=Path, default=None)

@@ -128,7 +128,7 @@ def main() -> None:
     p.add_argument("--iterations", type=int, default=2, help="iLQG iterations per replanning")
     p.add_argument("--replan-every", type=int, default=2)
     p.add_argument("--initial-iterations", type=int, default=50)
-    p.add_argument("--tol", type=float, default=1e-3, help="tol_rel_cost of each window's iLQG")
+    p.add_argument("--tol", type=float, default=1e-2, help="tol_rel_cost of each window's iLQG")
     p.add_argument("--final-linearization", action="store_true")
     p.add_argument("--threads", type=int, default=1, help="MuJoCo simulation threads of the teacher")
     p.add_argument(

@@ -56,9 +56,10 @@ logger = logging.getLogger(__name__)
 
 
 def _window_ilqg_settings() -> ILQGSettings:
-    # A warm-started window is nearly converged: stop iterating once a step gains less than 0.1 % (the
-    # planner's MPC tolerance).
-    return ILQGSettings(tol_rel_cost=1e-3)
+    # A warm-started window is nearly converged: stop iterating once a step gains less than 1 %, so the
+    # second iteration (a second linearization) is only paid for when the first one moved the plan. This is
+    # what benchmarks/teacher_robustness.py ran with on Hopper-v5 and Walker2d-v5.
+    return ILQGSettings(tol_rel_cost=1e-2)
 
 
 @runtime_checkable
@@ -130,7 +131,7 @@ class TeacherSettings:
     :param temperature: cost scale of the soft-optimal covariance ``temperature * Q_uu^{-1}`` (thesis §3.4);
         must be positive, so that the label's precision exists.
     :param ilqg_settings: the constants of every window's iLQG solve (default: ``ILQGSettings`` with
-        ``tol_rel_cost = 1e-3``, the planner's MPC tolerance).
+        ``tol_rel_cost = 1e-2``: a replanning stops after an iteration that gained less than 1 %).
     :param final_linearization: linearize once more at each replanning's final trajectory and take the
         gains and ``Q_uu`` from a backward pass there (``ILQG.solve(..., compute_controller=True)``); the
         default ``False`` uses the last iteration's backward pass, saving one linearization per replanning.
