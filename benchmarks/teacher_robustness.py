@@ -62,7 +62,17 @@ def run_seed(env_id: str, seed: int, steps: int, sigma: float, teacher: Any) -> 
         healthy += 1
         if truncated:
             break
+        if (t + 1) % 100 == 0:
+            print(
+                f"  seed {seed} step {t + 1}: v_x {np.mean(vx[-100:]):.2f} m/s, "
+                f"{(t + 1) / (time.perf_counter() - t1):.2f} states/s",
+                flush=True,
+            )
     label_wall = time.perf_counter() - t1
+    # Why an episode ended: the env's health check reads qpos[1] (height) and qpos[2] (pitch) on the planar
+    # walkers, and every entry of state_vector()[2:] on Hopper.
+    final = {"height": float(d.qpos[1]), "pitch": float(d.qpos[2]), "max_abs_state": float(np.max(np.abs(
+        np.concatenate([d.qpos[2:], d.qvel]))))}
     env.close()
     tm = teacher.timings
     per = tm.per_replan()
@@ -72,6 +82,8 @@ def run_seed(env_id: str, seed: int, steps: int, sigma: float, teacher: Any) -> 
         "healthy": bool(healthy >= steps),
         "v_x": float(np.mean(vx)) if vx else 0.0,
         "stock_return": ret,
+        "terminated": bool(terminated),
+        "final_state": final,
         "labelled_states": tm.steps,
         "states_per_second": tm.steps / label_wall if label_wall > 0 else float("nan"),
         "initial_plan_s": initial_s,
@@ -116,13 +128,14 @@ def main() -> None:
     p.add_argument("--iterations", type=int, default=2, help="iLQG iterations per replanning")
     p.add_argument("--replan-every", type=int, default=2)
     p.add_argument("--initial-iterations", type=int, default=50)
-    p.add_argument("--tol", type=float, default=1e-3, help="tol_rel_cost of each window's iLQG")
+    p.add_argument("--tol", type=float, default=1e-2, help="tol_rel_cost of each window's iLQG")
     p.add_argument("--final-linearization", action="store_true")
     p.add_argument("--threads", type=int, default=1, help="MuJoCo simulation threads of the teacher")
     p.add_argument(
         "--cost", nargs="*", default=[], metavar="NAME=VALUE",
         help="LocomotionCost.for_env overrides, e.g. target_velocity=2",
     )
+    p.add_argument("--fd-fresh-steps", type=int, default=None, help="TeacherSettings.fd_fresh_steps")
     p.add_argument("--out", type=Path, default=None)
     args = p.parse_args()
     logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(name)s: %(message)s")
@@ -135,6 +148,7 @@ def main() -> None:
         initial_iterations=args.initial_iterations,
         ilqg_settings=ILQGSettings(tol_rel_cost=args.tol),
         final_linearization=args.final_linearization,
+        fd_fresh_steps=args.fd_fresh_steps,
     )
     teacher = ReplanningTeacher.for_env(args.env, settings, n_threads=args.threads, **overrides)
     config = {
@@ -149,6 +163,7 @@ def main() -> None:
             "initial_iterations": settings.initial_iterations,
             "tol_rel_cost": args.tol,
             "final_linearization": settings.final_linearization,
+            "fd_fresh_steps": settings.fd_fresh_steps,
         },
         "cost": repr(teacher.cost),
         "cost_overrides": overrides,
@@ -163,7 +178,8 @@ def main() -> None:
             f"{args.env} seed {seed}: healthy {row['healthy_steps']}/{args.steps}, v_x {row['v_x']:.2f} m/s, "
             f"return {row['stock_return']:.0f}, {row['states_per_second']:.1f} states/s, "
             f"per replan FD {pr['fd']:.3f} s, backward {pr['backward']:.3f} s, line search "
-            f"{pr['line_search']:.3f} s, other {pr['other']:.3f} s, fallbacks {row['fallbacks']}",
+            f"{pr['line_search']:.3f} s, other {pr['other']:.3f} s, fallbacks {row['fallbacks']}; final state "
+            f"{row['final_state']}",
             flush=True,
         )
         if args.out is not None:

@@ -40,9 +40,12 @@ from sb3_gps.costs.base import Cost, CostDerivatives
 from sb3_gps.dynamics.base import Array, Dynamics
 from sb3_gps.trajopt.backward_pass import symmetrize
 from sb3_gps.trajopt.ilqg import ILQG, ILQGResult, ILQGSettings
+from sb3_gps.trajopt.policy_kl import PolicyKLPenalty, PolicyMean, PolicyMeanJacobian, StateAdd
 
 __all__ = [
     "GuidingPenalty",
+    "WindowJacobianCache",
+    "guiding_penalty",
     "ReplanningTeacher",
     "TeacherLabel",
     "TeacherSettings",
@@ -53,9 +56,10 @@ logger = logging.getLogger(__name__)
 
 
 def _window_ilqg_settings() -> ILQGSettings:
-    # A warm-started window is nearly converged: stop iterating once a step gains less than 0.1 % (the
-    # planner's MPC tolerance).
-    return ILQGSettings(tol_rel_cost=1e-3)
+    # A warm-started window is nearly converged: stop iterating once a step gains less than 1 %, so the
+    # second iteration (a second linearization) is only paid for when the first one moved the plan. This is
+    # what benchmarks/teacher_robustness.py ran with on Hopper-v5 and Walker2d-v5.
+    return ILQGSettings(tol_rel_cost=1e-2)
 
 
 @runtime_checkable
@@ -81,6 +85,37 @@ class GuidingPenalty(Protocol):
         ...
 
 
+def guiding_penalty(
+    lam: float,
+    policy_precision: ArrayLike,
+    mean: PolicyMean,
+    mean_and_jacobian: PolicyMeanJacobian,
+    state_add: StateAdd,
+    horizon: int,
+) -> PolicyKLPenalty:
+    """The adaptive guiding term ``-lambda log pi_theta(u | x)`` (thesis §5.2) of a Gaussian policy, up to a
+    constant, for every step of a window: ``lambda / 2 (u - mu_pi(x))^T Sigma_pi^{-1} (u - mu_pi(x))``.
+
+    :param lam: the weight ``lambda >= 0`` (the caller's dual variable).
+    :param policy_precision: ``Sigma_pi^{-1}`` ``[nu, nu]`` (state-independent policy covariance).
+    :param mean: the policy mean at a batch of states, ``X[..., nx] -> [..., nu]``.
+    :param mean_and_jacobian: the mean and its tangent-space Jacobian at a flat batch of states.
+    :param state_add: the dynamics' ``x ⊕ dx``.
+    :param horizon: the teacher's window ``H``.
+    :return: the penalty, to pass as ``policy_penalty`` to :meth:`ReplanningTeacher.label`.
+    :raises ValueError: on a negative or non-finite ``lam`` or a precision that is not ``[nu, nu]``.
+    """
+    P = np.asarray(policy_precision, dtype=np.float64)
+    if P.ndim != 2 or P.shape[0] != P.shape[1]:
+        raise ValueError(f"policy_precision must have shape [nu, nu], got {P.shape}")
+    if not (math.isfinite(lam) and lam >= 0.0):
+        raise ValueError(f"lam must be finite and >= 0, got {lam}")
+    return PolicyKLPenalty(
+        np.full(int(horizon), float(lam)), np.broadcast_to(P, (int(horizon),) + P.shape), mean, mean_and_jacobian,
+        state_add,
+    )
+
+
 @dataclass(frozen=True)
 class TeacherSettings:
     """Constants of :class:`ReplanningTeacher`.
@@ -96,10 +131,16 @@ class TeacherSettings:
     :param temperature: cost scale of the soft-optimal covariance ``temperature * Q_uu^{-1}`` (thesis §3.4);
         must be positive, so that the label's precision exists.
     :param ilqg_settings: the constants of every window's iLQG solve (default: ``ILQGSettings`` with
-        ``tol_rel_cost = 1e-3``, the planner's MPC tolerance).
+        ``tol_rel_cost = 1e-2``: a replanning stops after an iteration that gained less than 1 %).
     :param final_linearization: linearize once more at each replanning's final trajectory and take the
         gains and ``Q_uu`` from a backward pass there (``ILQG.solve(..., compute_controller=True)``); the
         default ``False`` uses the last iteration's backward pass, saving one linearization per replanning.
+    :param fd_fresh_steps: ``None`` (default) linearizes every step of every window. An integer ``F``
+        linearizes only the window's first ``F`` steps afresh and, for later steps, reuses the Jacobians last
+        computed for the same global step by an earlier linearization (a window's new last steps, never
+        linearized before, are computed too). The window's head, which the label comes from, is always
+        exact; the tail's Jacobians are up to ``(H - F) / r`` replannings old. A departure from MuJoCo MPC's
+        iLQG, for speed; the line search still rolls out the true dynamics.
     :raises ValueError: if a constant is out of range.
     """
 
@@ -110,8 +151,14 @@ class TeacherSettings:
     temperature: float = 1.0
     ilqg_settings: ILQGSettings = field(default_factory=_window_ilqg_settings)
     final_linearization: bool = False
+    fd_fresh_steps: int | None = None
 
     def __post_init__(self) -> None:
+        if self.fd_fresh_steps is not None:
+            f = self.fd_fresh_steps
+            if isinstance(f, bool) or int(f) != f or not 1 <= f <= self.horizon:
+                raise ValueError(f"TeacherSettings.fd_fresh_steps must be None or in [1, horizon], got {f!r}")
+            object.__setattr__(self, "fd_fresh_steps", int(f))
         for name in ("horizon", "iterations_per_replan", "replan_every", "initial_iterations"):
             value = getattr(self, name)
             if isinstance(value, bool) or int(value) != value or value < 1:
@@ -209,6 +256,104 @@ class _Plan:
     Quu: Array
 
 
+class WindowJacobianCache:
+    """A :class:`~sb3_gps.dynamics.base.Dynamics` that linearizes only a window's head afresh (see
+    :attr:`TeacherSettings.fd_fresh_steps`) and delegates everything else to the wrapped dynamics.
+
+    :param dynamics: the wrapped dynamics.
+    :param fresh_steps: steps at the start of every window that are always linearized.
+    """
+
+    def __init__(self, dynamics: Dynamics, fresh_steps: int) -> None:
+        self.inner = dynamics
+        self.fresh_steps = int(fresh_steps)
+        #: Global step at which the window being planned starts; the teacher sets it before each solve.
+        self.window_start = 0
+        self._A: dict[int, Array] = {}
+        self._B: dict[int, Array] = {}
+        #: Steps linearized by the wrapped dynamics, and steps served from the cache, so far.
+        self.fresh_rows = 0
+        self.reused_rows = 0
+
+    def clear(self) -> None:
+        """Forget every cached Jacobian (a new rollout)."""
+        self._A.clear()
+        self._B.clear()
+
+    @property
+    def nx(self) -> int:
+        """The wrapped dynamics' ``nx``."""
+        return self.inner.nx
+
+    @property
+    def ndx(self) -> int:
+        """The wrapped dynamics' ``ndx``."""
+        return self.inner.ndx
+
+    @property
+    def nu(self) -> int:
+        """The wrapped dynamics' ``nu``."""
+        return self.inner.nu
+
+    @property
+    def control_bounds(self) -> tuple[Array, Array] | None:
+        """The wrapped dynamics' control bounds."""
+        return self.inner.control_bounds
+
+    def step(self, x: Array, u: Array) -> Array:
+        """The wrapped dynamics' ``step``."""
+        return self.inner.step(x, u)
+
+    def rollout(self, x0: Array, U: Array) -> Array:
+        """The wrapped dynamics' ``rollout``."""
+        return self.inner.rollout(x0, U)
+
+    def rollout_feedback(self, x0: Array, policy: Any, noise: Array | None = None) -> tuple[Array, Array]:
+        """The wrapped dynamics' ``rollout_feedback``."""
+        return self.inner.rollout_feedback(x0, policy, noise)
+
+    def state_diff(self, x_ref: Array, x: Array) -> Array:
+        """The wrapped dynamics' ``state_diff``."""
+        return self.inner.state_diff(x_ref, x)
+
+    def state_add(self, x: Array, dx: Array) -> Array:
+        """The wrapped dynamics' ``state_add``."""
+        return self.inner.state_add(x, dx)
+
+    def linearize(self, X: Array, U: Array, eps: float = 1e-6, centered: bool = False) -> tuple[Array, Array]:
+        """Jacobians along the window ``X[T(+1)], U[T]`` that starts at :attr:`window_start`: the head and
+        never-linearized steps from the wrapped dynamics, the rest from the cache.
+
+        :param X: states ``[T + 1, nx]`` or ``[T, nx]``.
+        :param U: controls ``[T, nu]``.
+        :param eps: finite-difference step, passed on.
+        :param centered: central differences, passed on.
+        :return: ``A[T, ndx, ndx]``, ``B[T, ndx, nu]``.
+        """
+        U = np.asarray(U, dtype=np.float64)
+        X = np.asarray(X, dtype=np.float64)
+        T = U.shape[0]
+        s = self.window_start
+        for old in [g for g in self._A if g < s]:
+            del self._A[old], self._B[old]
+        fresh = [j for j in range(T) if j < self.fresh_steps or (s + j) not in self._A]
+        A = np.empty((T, self.ndx, self.ndx))
+        B = np.empty((T, self.ndx, self.nu))
+        if fresh:
+            idx = np.asarray(fresh)
+            A_f, B_f = self.inner.linearize(X[idx], U[idx], eps=eps, centered=centered)
+            A[idx], B[idx] = A_f, B_f
+            for j in fresh:
+                self._A[s + j], self._B[s + j] = A[j].copy(), B[j].copy()
+        recomputed = set(fresh)
+        for j in range(T):
+            if j not in recomputed:
+                A[j], B[j] = self._A[s + j], self._B[s + j]
+        self.fresh_rows += len(fresh)
+        self.reused_rows += T - len(fresh)
+        return A, B
+
+
 class ReplanningTeacher:
     """Soft iLQG replanned along a rollout (see the module docstring).
 
@@ -229,7 +374,10 @@ class ReplanningTeacher:
         self.dynamics = dynamics
         self.cost = cost
         self.settings = settings
-        self._ilqg = ILQG(dynamics, cost, settings.ilqg_settings, temperature=settings.temperature)
+        fresh = settings.fd_fresh_steps
+        self._cache = None if fresh is None else WindowJacobianCache(dynamics, fresh)
+        planning_dynamics: Dynamics = dynamics if self._cache is None else self._cache
+        self._ilqg = ILQG(planning_dynamics, cost, settings.ilqg_settings, temperature=settings.temperature)
         self._plan: _Plan | None = None
         self._last_t = -1
         self._timings = TeacherTimings()
@@ -334,8 +482,13 @@ class ReplanningTeacher:
         return np.concatenate([U0[:H], pad], axis=0)
 
     # ------------------------------------------------------------------ planning
-    def _solve(self, x: Array, U_guess: Array, iterations: int, penalty: GuidingPenalty | None) -> ILQGResult | None:
-        """One window's iLQG solve, or ``None`` if it could not even start (non-finite warm start)."""
+    def _solve(
+        self, t: int, x: Array, U_guess: Array, iterations: int, penalty: GuidingPenalty | None
+    ) -> ILQGResult | None:
+        """The iLQG solve of the window starting at step ``t``, or ``None`` if it could not even start
+        (non-finite warm start)."""
+        if self._cache is not None:
+            self._cache.window_start = t
         try:
             return self._ilqg.solve(
                 x,
@@ -409,7 +562,9 @@ class ReplanningTeacher:
         bounds = self.dynamics.control_bounds
         if bounds is not None:
             guess = np.clip(guess, bounds[0], bounds[1])
-        res = self._solve(x, guess, self.settings.initial_iterations, penalty)
+        if self._cache is not None:
+            self._cache.clear()
+        res = self._solve(0, x, guess, self.settings.initial_iterations, penalty)
         plan = self._accept(res, 0)
         if plan is None:
             logger.warning("ReplanningTeacher: the first window failed; acting open loop on the initial guess")
@@ -428,7 +583,7 @@ class ReplanningTeacher:
         old = self._require_plan()
         shift = min(t - old.start, self.settings.horizon)
         guess = np.concatenate([old.U[shift:], np.repeat(old.U[-1:], shift, axis=0)], axis=0)
-        res = self._solve(x, guess, self.settings.iterations_per_replan, penalty)
+        res = self._solve(t, x, guess, self.settings.iterations_per_replan, penalty)
         self._record(res)
         self._timings.replans += 1
         plan = self._accept(res, t)
