@@ -57,7 +57,7 @@ from sb3_gps.dynamics.base import Array
 from sb3_gps.evaluation import forward_position_index
 from sb3_gps.policies.gaussian_mlp import GaussianMlpPolicy
 from sb3_gps.trajopt.policy_kl import PolicyKLPenalty, gaussian_kl
-from sb3_gps.trajopt.teacher import ReplanningTeacher, TeacherSettings, TeacherTimings
+from sb3_gps.trajopt.teacher import ReplanningTeacher, TeacherSettings, TeacherTimings, guiding_penalty
 
 logger = logging.getLogger(__name__)
 
@@ -232,15 +232,14 @@ class MPCGuidedGPS(GuidedPolicySearch):
     def _policy_penalty(self) -> PolicyKLPenalty:
         """``temperature * lambda / 2 |u - mu_theta(x)|^2_{Sigma_pi^-1}`` over the teacher's window: ``-lambda log pi``
         up to a constant, in the units of the unscaled cost the teacher plans."""
-        H = self.teacher().settings.horizon
-        precision = np.linalg.inv(self.policy.action_covariance())
         mean_fn, jac_fn = self._policy_fns()
-        return PolicyKLPenalty(
-            np.full(H, self.lam * self.temperature),
-            np.broadcast_to(precision, (H,) + precision.shape),
+        return guiding_penalty(
+            self.lam * self.temperature,
+            np.linalg.inv(self.policy.action_covariance()),
             mean_fn,
             jac_fn,
             self._dyn().state_add,
+            self.teacher().settings.horizon,
         )
 
     def _run_episode(self, seed: int, beta: float, label: bool) -> Episode:
