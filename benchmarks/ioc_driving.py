@@ -66,6 +66,18 @@ logger = logging.getLogger("ioc_driving")
 DEFAULT_OUT = Path("benchmarks/results/ioc/driving")
 MODELS = ("gp", "linear")
 MODEL_LABELS = {"gp": "learned (GP)", "linear": "learned (linear)", "holdout": "holdout demos"}
+# The GP fit: inducing points (evenly subsampled demo steps), L-BFGS-B iterations and restarts per
+# augmented-Lagrangian round (few: the fit starts at the linear solution, and one objective evaluation costs
+# ~0.4 s), the first regularizer weight tried from that warm start, and the kernel's input noise s2.
+GP_INDUCING = 50
+GP_MAX_ITER = 40
+GP_MAX_RESTARTS = 1
+GP_REG_INIT_WARM = 1e-3
+GP_NOISE = 0.1
+# The regularizer tolerance relative to the learned cost's scale, and the round limit: from the warm start
+# w_r is small from the first round on, and each round costs minutes.
+GP_REG_TOL = 1e-4
+GP_MAX_ROUNDS = 8
 
 
 def _atomic_write(path: Path, writer: Callable[[Any], None], binary: bool = False) -> None:
@@ -87,48 +99,72 @@ def _atomic_write(path: Path, writer: Callable[[Any], None], binary: bool = Fals
         raise
 
 
-def make_learner(model: str, dynamics: DrivingDynamics, scenario: Scenario, quick: bool = False) -> LocalIOC:
+def make_learner(
+    model: str,
+    dynamics: DrivingDynamics,
+    scenario: Scenario,
+    quick: bool = False,
+    warm_start: Array | None = None,
+) -> LocalIOC:
     """The local IOC learner of one cost model.
+
+    The GP model is a residual GP: its linear part holds the state features too (§4.5's ``w^T f_l``), so
+    that the cost extrapolates linearly away from the demos, where the zero-mean GP term reverts to 0, and
+    the GP models what the linear features miss. Started from the linear IOC's weights (``warm_start``)
+    with ``y = 0``, it begins at the linear solution.
 
     :param model: ``"gp"`` or ``"linear"``.
     :param dynamics: the ego dynamics.
     :param scenario: the traffic (the car-zone features move with it).
     :param quick: smoke-test settings (few iterations, a loose regularizer tolerance); not for results.
+    :param warm_start: ``"gp"`` only: initial weights of its linear part (state then action features), e.g.
+        the linear IOC's; ``None`` starts from ones.
     :return: the learner.
     :raises ValueError: on an unknown model.
     """
     state, actions = driving_state_features(scenario), driving_action_features()
+    if model not in MODELS:
+        raise ValueError(f"unknown cost model {model!r}; available: {', '.join(MODELS)}")
+    if model == "linear":
+        if quick:
+            return LocalIOC(dynamics, [*state, *actions], min_decrease=0.5, max_iter=30, max_restarts=1, reg_tol=1e-2)
+        return LocalIOC(dynamics, [*state, *actions], min_decrease=0.5, gtol=1e-6, ftol=1e-9, max_iter=300)
+    # From the linear solution w_r starts small: the linear cost alone already makes every Q_uu positive
+    # definite, and a large w_r would first pull the weights away from it.
+    reg_init = 1.0 if warm_start is None else GP_REG_INIT_WARM
     if quick:
-        linear = [*state, *actions] if model == "linear" else actions
         return LocalIOC(
             dynamics,
-            [*state, *actions] if model == "linear" else state,
-            model,
-            linear_features=() if model == "linear" else linear,
+            state,
+            "gp",
+            linear_features=[*state, *actions],
+            init_weights=warm_start,
+            reg_init=reg_init,
             min_decrease=0.5,
             max_iter=30,
             max_restarts=1,
             reg_tol=1e-2,
             max_inducing=20,
         )
-    if model == "linear":
-        return LocalIOC(dynamics, [*state, *actions], min_decrease=0.5, gtol=1e-6, ftol=1e-9, max_iter=300)
-    if model == "gp":
-        # Looser tolerances than LocalIOC's defaults and 100 inducing points: one GP objective evaluation over
-        # 16 x 130 steps costs ~0.2 s, and the Table 4.1 statistics do not resolve the last digits.
-        return LocalIOC(
-            dynamics,
-            state,
-            "gp",
-            linear_features=actions,
-            min_decrease=0.5,
-            gtol=1e-5,
-            ftol=1e-8,
-            max_iter=150,
-            max_inducing=100,
-            max_rounds=15,
-        )
-    raise ValueError(f"unknown cost model {model!r}; available: {', '.join(MODELS)}")
+    # Looser tolerances than LocalIOC's defaults and few inducing points: one GP objective evaluation over
+    # 16 x 130 steps costs O(n) in them, and the Table 4.1 statistics do not resolve the last digits.
+    return LocalIOC(
+        dynamics,
+        state,
+        "gp",
+        linear_features=[*state, *actions],
+        init_weights=warm_start,
+        reg_init=reg_init,
+        min_decrease=0.5,
+        gtol=1e-5,
+        ftol=1e-8,
+        max_iter=GP_MAX_ITER,
+        max_restarts=GP_MAX_RESTARTS,
+        max_inducing=GP_INDUCING,
+        max_rounds=GP_MAX_ROUNDS,
+        reg_tol=GP_REG_TOL,
+        gp_noise=GP_NOISE,
+    )
 
 
 def get_demos(style: str, scenario: Scenario, x0s: Array, T: int, seed: int, path: Path, noise: float) -> DrivingDemos:
@@ -404,6 +440,16 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             "dt": dyn.dt,
             "action_noise": args.noise,
             "models": list(args.models),
+            "gp": {
+                "form": "residual: GP over the state features plus all features linear, warm-started from linear",
+                "max_inducing": GP_INDUCING if not args.quick else 20,
+                "max_iter": GP_MAX_ITER if not args.quick else 30,
+                "max_restarts": GP_MAX_RESTARTS,
+                "reg_init_warm": GP_REG_INIT_WARM,
+                "input_noise": GP_NOISE,
+                "reg_tol": GP_REG_TOL,
+                "max_rounds": GP_MAX_ROUNDS,
+            },
         },
         "styles": {},
     }
@@ -414,8 +460,14 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
         paths[style] = {}
         entry: dict[str, Any] = {"holdout": stats[style]["holdout"].as_dict(), "models": {}}
         logger.info("%s holdout: %s", style, stats[style]["holdout"])
-        for model in args.models:
-            ioc = make_learner(model, dyn, scenario, args.quick)
+        # The linear fit first: its weights warm-start the GP's linear part (make_learner), and it is
+        # fitted for that even when only the GP is asked for.
+        warm: Array | None = None
+        warm_s = 0.0
+        order = ["linear"] if "gp" in args.models else []
+        order += [m for m in args.models if m not in order]
+        for model in order:
+            ioc = make_learner(model, dyn, scenario, args.quick, warm_start=warm if model == "gp" else None)
             start = time.perf_counter()
             try:
                 cost = ioc.fit(train.pairs())
@@ -424,6 +476,11 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
                 entry["models"][model] = {"error": str(exc)}
                 continue
             fit_s = time.perf_counter() - start
+            if model == "linear":
+                assert ioc.result_ is not None
+                warm, warm_s = ioc.result_.weights.copy(), fit_s
+                if model not in args.models:
+                    continue
             start = time.perf_counter()
             planned = [plan_path(dyn, cost, scenario, x0, T) for x0 in x_hold]
             plan_s = time.perf_counter() - start
@@ -443,6 +500,9 @@ def run(args: argparse.Namespace) -> dict[str, Any]:
             }
             if res.gp is not None:
                 entry["models"][model]["gp_lambda"] = res.gp.lam.tolist()
+                entry["models"][model]["gp_y_range"] = [float(res.gp.y.min()), float(res.gp.y.max())]
+                entry["models"][model]["warm_start"] = "linear" if warm is not None else "ones"
+                entry["models"][model]["warm_start_fit_seconds"] = warm_s
             logger.info("%s %s: %s (fit %.0fs, plan %.0fs)", style, model, stats[style][model], fit_s, plan_s)
         results["styles"][style] = entry
     table = report(results, stats, styles, list(args.models), out)

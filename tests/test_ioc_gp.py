@@ -180,3 +180,34 @@ def test_gp_configuration_errors() -> None:
         GPCost([LinearState([0, 1])], np.zeros((3, 1)), np.zeros(3), [1.0, 1.0], 1.0, 0.1)
     with pytest.raises(ValueError, match="lam"):
         GPCost([LinearState([0, 1])], np.zeros((3, 2)), np.zeros(3), [1.0, -1.0], 1.0, 0.1)
+
+
+def test_residual_gp_starts_at_the_linear_cost() -> None:
+    # The driving benchmark's residual GP: the GP features are also linear features. At y = 0 its cost, and
+    # so its IOC log-likelihood, is exactly the linear cost's with the same weights.
+    rng = np.random.default_rng(3)
+    dyn = PendulumDynamics(max_torque=None)
+    demos = []
+    for T in (6, 5):
+        U = 0.5 * rng.normal(size=(T, 1))
+        demos.append((dyn.rollout(0.5 * rng.normal(size=2), U), U))
+    gp_feats = [LinearState([0, 1]), QuadraticSetpoint([1])]
+    lin_feats = [*gp_feats, ActionSquared(), DummyRegularizer()]
+    w = np.array([0.3, -0.2, 1.5, 2.0, 0.0])
+    lik = GPLikelihood(dyn, gp_feats, lin_feats, demos, max_inducing=8, noise=0.05)
+    z = lik.initial_point(w)
+    linear = LinearFeatureCost(lin_feats[:-1], w[:-1])
+    gp = lik.cost(z)
+    X, U = demos[0]
+    np.testing.assert_allclose(gp.value(X, U), linear.value(X, U), rtol=1e-14, atol=1e-14)
+    ioc, _ = lik.parts(z)
+    assert ioc == pytest.approx(log_likelihood(dyn, linear, demos), rel=1e-12)
+    # Away from y = 0 the GP adds to the linear part, and the gradient stays exact in every parameter.
+    n = lik.inducing.shape[0]
+    z[:n] = 0.3 * rng.normal(size=n)
+    z[-1] = 0.2
+    value, grad = lik.value_and_grad(z)
+    assert grad is not None
+    fd = np.array([(lik.value(z + e) - lik.value(z - e)) / (2 * EPS) for e in EPS * np.eye(z.size)])
+    np.testing.assert_allclose(grad, fd, rtol=1e-5, atol=1e-5 * np.max(np.abs(fd)))
+    assert value == pytest.approx(lik.value(z), rel=1e-13)
