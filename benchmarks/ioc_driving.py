@@ -73,7 +73,10 @@ GP_INDUCING = 50
 GP_MAX_ITER = 40
 GP_MAX_RESTARTS = 1
 GP_REG_INIT_WARM = 1e-3
-GP_NOISE = 0.1
+# s2 = 0.3: on the aggressive demos (8 holdout starts) 0.1 let the GP lower the cost of speeding and of
+# passing close to cars (10.6 s behind, 15.0 s in front over 16 paths against 3.6 s and 4.7 s), and 1.0
+# shrank the GP outputs to |y| < 0.003, i.e. back to the linear cost.
+GP_NOISE = 0.3
 # The regularizer tolerance relative to the learned cost's scale, and the round limit: from the warm start
 # w_r is small from the first round on, and each round costs minutes.
 GP_REG_TOL = 1e-4
