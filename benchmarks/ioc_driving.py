@@ -6,8 +6,9 @@ Run as ``benchmarks/ioc_experiments.py driving [options]`` (or this file directl
 1. the style's synthetic driver (:class:`~sb3_gps.envs.driving.StyleDemonstrator`, a hidden cost that is not a
    weighting of the learner's features, small action noise) drives 16 training and 16 holdout examples of
    13 s (130 steps of 0.1 s) from random starts in one fixed traffic scenario;
-2. local IOC learns a GP cost (§4.5: GP over the state features, linear action penalties) and a linear
-   cost (§4.4) from the training examples alone;
+2. local IOC learns a linear cost (§4.4) and a GP cost (§4.5: a GP over the state features plus all features
+   linearly, a residual GP warm-started from the linear solution; :func:`make_learner`) from the training
+   examples alone;
 3. paths optimal under each learned cost (best iLQG optimum of the same cost-free initializations the
    demonstrator uses) are planned from the holdout starts and compared with the holdout demos by the
    Table 4.1 statistics (:mod:`sb3_gps.envs.driving.evaluation`);
