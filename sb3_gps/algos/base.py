@@ -23,6 +23,7 @@ import time
 from abc import abstractmethod
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import Any, ClassVar, TypeVar
 
 import gymnasium as gym
@@ -36,6 +37,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback
 
+import sb3_gps
 from sb3_gps.algos.array_store import ArrayStore
 from sb3_gps.algos.temperature import half_control_range, temperature_factor_for_action_std
 from sb3_gps.algos.v010_compat import CONTROLLER_GROUP, rename_attributes, upgrade_store
@@ -47,6 +49,7 @@ from sb3_gps.policies.feedback import PolicyOnStates
 from sb3_gps.policies.gaussian_mlp import GaussianMlpPolicy
 from sb3_gps.trajopt.controller import LinearGaussianController
 from sb3_gps.trajopt.ilqg import ILQG, ILQGSettings
+from sb3_gps.trajopt.plan_cache import PlanCache, PlanKey, array_digest, canonical_json, cost_fingerprint
 from sb3_gps.trajopt.planner import TrajectoryPlanner
 
 logger = logging.getLogger(__name__)
@@ -110,6 +113,11 @@ class GuidedPolicySearch(BaseAlgorithm):
     :param policy_kwargs: keyword arguments of the policy; ``dtype`` defaults to ``torch.float64`` (for
         L-BFGS) unless given.
     :param n_threads: simulation threads; ``None`` means the number of cores.
+    :param plan_cache: a :class:`~sb3_gps.trajopt.plan_cache.PlanCache` or its folder: planned initial
+        distributions are loaded from it when every setting that determines them matches, and stored in it
+        after planning; ``None`` (default) always plans. A loaded plan's simulated steps are added to
+        ``time/sim_steps`` and its planning seconds to :attr:`reused_planning_seconds`. Not used with
+        demonstrations, not saved with the model.
     :param tensorboard_log: TensorBoard log folder, or ``None``.
     :param verbose: 0 none, 1 info, 2 debug (SB3's convention).
     :param seed: seed of numpy, torch and the samples.
@@ -121,6 +129,9 @@ class GuidedPolicySearch(BaseAlgorithm):
 
     policy_aliases: ClassVar[dict[str, type[BasePolicy]]] = {"MlpPolicy": GaussianMlpPolicy}
     policy: GaussianMlpPolicy
+    # Not saved with the model (a folder on the machine that trained it); a loaded model has none.
+    plan_cache: PlanCache | None = None
+    reused_planning_seconds: float = 0.0
     renamed_since_v010: ClassVar[dict[str, str]] = {}
     """Names changed since sb3-gps 0.1.0, old -> new, of pickled attributes and of per-condition arrays of
     :attr:`gps_state`; ``load`` moves a 0.1.0 model's values to the new names (:mod:`sb3_gps.algos.v010_compat`)."""
@@ -143,6 +154,7 @@ class GuidedPolicySearch(BaseAlgorithm):
         policy_fit_iterations: int = 100,
         policy_kwargs: dict[str, Any] | None = None,
         n_threads: int | None = None,
+        plan_cache: PlanCache | str | Path | None = None,
         tensorboard_log: str | None = None,
         verbose: int = 0,
         seed: int | None = None,
@@ -185,6 +197,10 @@ class GuidedPolicySearch(BaseAlgorithm):
         self.ilqg_settings = ILQGSettings() if ilqg_settings is None else ilqg_settings
         self.policy_fit_iterations = int(policy_fit_iterations)
         self.n_threads = n_threads
+        self.plan_cache = PlanCache.coerce(plan_cache)
+        #: Wall seconds that the plans loaded from :attr:`plan_cache` took when they were planned; the
+        #: benchmark adds them to a run's wall clock so that a cache hit buys no extra training time.
+        self.reused_planning_seconds = 0.0
         self._explicit_conditions = None if conditions is None else np.array(conditions, dtype=np.float64)
         self._demonstrations = (
             None
@@ -285,9 +301,41 @@ class GuidedPolicySearch(BaseAlgorithm):
             )
         else:
             planner = TrajectoryPlanner(dyn, cost, temperature=self.temperature, ilqg_settings=self.ilqg_settings)
+        cache = self.plan_cache
         for x0 in self.conditions:
-            out.append(planner.plan(x0, T, planner.default_initial_guess()).controller)
+            if cache is None:
+                out.append(planner.plan(x0, T, planner.default_initial_guess()).controller)
+                continue
+            key = self._plan_key(x0, planner)
+            cached = cache.load(key, dyn.nx, dyn.nu, dyn.ndx, dyn.state_diff)
+            if cached is None:
+                t0, steps0 = time.perf_counter(), dyn.simulated_steps
+                controller = planner.plan(x0, T, planner.default_initial_guess()).controller
+                cache.store(key, controller, time.perf_counter() - t0, dyn.simulated_steps - steps0)
+                out.append(controller)
+                continue
+            logger.info("%s: initial distribution loaded from %s", type(self).__name__, cache.path(key))
+            # Charged as if planned here: sim-step budgets and time/sim_steps stay those of an uncached run.
+            dyn.simulated_steps += cached.sim_steps
+            self.reused_planning_seconds += cached.seconds
+            out.append(cached.controller)
         return out
+
+    def _plan_key(self, x0: Array, planner: TrajectoryPlanner) -> PlanKey:
+        """Everything that determines the planned initial distribution from ``x0`` (see :class:`PlanKey`)."""
+        dyn, cost = self._dyn(), self._cost()
+        spec = dyn.env.unwrapped.spec
+        return PlanKey(
+            env_id=self.env_id or "",
+            env_kwargs=canonical_json({} if spec is None else dict(spec.kwargs)),
+            model_digest=dyn.model_digest(),
+            frame_skip=dyn.frame_skip,
+            x0_digest=array_digest(x0),
+            horizon=self.horizon,
+            cost=cost_fingerprint(cost, dyn.nx, dyn.nu, x0),
+            planner=canonical_json(planner.fingerprint()),
+            version=sb3_gps.__version__,
+        )
 
     def _calibrate_temperature(self, controllers: list[LinearGaussianController]) -> list[LinearGaussianController]:
         """Choose :attr:`temperature` so that the first distribution's median action std is
@@ -560,8 +608,10 @@ class GuidedPolicySearch(BaseAlgorithm):
 
     # ------------------------------------------------------------------ persistence
     def _excluded_save_params(self) -> list[str]:
-        """Live objects rebuilt by ``_setup_model`` or kept in :attr:`gps_state` are not pickled."""
-        return [*super()._excluded_save_params(), "dynamics", "controllers", "gps_state", "_pending_steps"]
+        """Live objects rebuilt by ``_setup_model`` or kept in :attr:`gps_state`, and the plan cache (a folder
+        of the machine that trained), are not pickled."""
+        excluded = ["dynamics", "controllers", "gps_state", "_pending_steps", "plan_cache"]
+        return [*super()._excluded_save_params(), *excluded]
 
     def _get_torch_save_params(self) -> tuple[list[str], list[str]]:
         """The policy and the run's arrays, both as state dicts (loaded with ``weights_only=True``)."""

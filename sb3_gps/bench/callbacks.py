@@ -155,7 +155,10 @@ class BenchCallback(BaseCallback):
     # ------------------------------------------------------------------ counters
     def elapsed(self) -> float:
         """Training seconds since the run started (evaluation time excluded)."""
-        return time.perf_counter() - self.start_time - self.eval_seconds
+        # A GPS model that loaded its initial plans from a cache is charged the seconds they took to plan,
+        # so that the cache buys no training time in an equal-wall-clock comparison.
+        reused = float(getattr(getattr(self, "model", None), "reused_planning_seconds", 0.0))
+        return time.perf_counter() - self.start_time - self.eval_seconds + reused
 
     def fraction(self) -> float:
         """The largest fraction of a budget limit used so far (1 = done)."""

@@ -57,6 +57,11 @@ def _parser() -> argparse.ArgumentParser:
         help="train the SB3 baselines on -(GPS cost), not the stock reward (runs: ALGO-gpscost; GPS: no effect)",
     )
     r.add_argument("--no-progress", action="store_true", help="no progress bars")
+    r.add_argument(
+        "--no-plan-cache",
+        action="store_true",
+        help="plan every GPS run's initial distributions itself (default: share them via OUT/plan_cache)",
+    )
     rep = sub.add_parser("report", help="table, CSV/JSON summaries and figures from finished runs")
     rep.add_argument("dir", type=Path)
     rep.add_argument("--to", type=Path, default=None, help="output folder (default DIR/report)")
@@ -116,6 +121,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         budget=_budget(args, suite.budget),
         train_on_gps_cost=args.train_on_gps_cost,
         progress=progress and args.jobs == 1 and args.executor == "local",
+        plan_cache=not args.no_plan_cache,
     )
     finished = sum(load_result(s) is not None for s in specs)
     _write(f"{suite.name}: {len(specs)} runs, {finished} finished earlier, writing to {args.out}")

@@ -230,6 +230,9 @@ class RunSpec:
         the parallel executors set 1.
     :param variant: a point of the suite's sweep axis (e.g. ``"h5"`` for 5 hidden units), appended to the
         label; empty for suites without one.
+    :param plan_cache: GPS-family runs load and store their planned initial distributions in
+        :attr:`plan_cache_dir`, shared by every run under ``out`` (the cache's keys hold every setting that
+        determines a plan, so sharing is safe); a loaded plan is charged its planning time and steps.
     """
 
     suite: str
@@ -244,6 +247,12 @@ class RunSpec:
     progress: bool = False
     threads: int | None = None
     variant: str = ""
+    plan_cache: bool = True
+
+    @property
+    def plan_cache_dir(self) -> Path | None:
+        """The shared folder of planned initial distributions, or ``None`` without :attr:`plan_cache`."""
+        return Path(self.out) / "plan_cache" if self.plan_cache else None
 
     @property
     def label(self) -> str:

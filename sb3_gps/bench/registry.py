@@ -123,6 +123,7 @@ def _common(run: RunSpec, tensorboard_log: str | None) -> dict[str, Any]:
         "policy_kwargs": {"net_arch": list(g.hidden)},
         "tensorboard_log": tensorboard_log,
         "n_threads": run.threads,
+        "plan_cache": run.plan_cache_dir,
     }
 
 

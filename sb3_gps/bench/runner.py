@@ -79,6 +79,7 @@ def plan_runs(
     budget: Budget | None = None,
     train_on_gps_cost: bool = False,
     progress: bool = False,
+    plan_cache: bool = True,
 ) -> list[RunSpec]:
     """The runs of a suite, in order env, algo, sweep point (``Suite.hidden_sweep``), seed.
 
@@ -90,6 +91,8 @@ def plan_runs(
     :param budget: the budget of every run (default: the suite's).
     :param train_on_gps_cost: train the SB3 baselines on ``-(GPS cost)`` (GPS runs are unaffected).
     :param progress: show a per-run progress bar (in-process runs).
+    :param plan_cache: share planned initial distributions between the GPS-family runs under ``out``
+        (:attr:`RunSpec.plan_cache`).
     :return: the run specs.
     :raises KeyError: for an unregistered algorithm.
     """
@@ -120,6 +123,7 @@ def plan_runs(
             out=Path(out),
             progress=progress,
             variant=variant,
+            plan_cache=plan_cache,
         )
         for env in (tuple(envs) if envs else suite.envs)
         for algo in algos

@@ -18,6 +18,7 @@ the raw action (MuJoCo itself clamps controls to ``ctrlrange`` for ctrl-limited 
 
 from __future__ import annotations
 
+import hashlib
 import logging
 import os
 import threading
@@ -155,6 +156,12 @@ class MujocoDynamics:
         else:
             raise TypeError(f"expected an env id or a gymnasium.Env, got {type(env_or_id).__name__}.")
         return cls(env, n_threads=n_threads)
+
+    def model_digest(self) -> str:
+        """SHA-256 of the compiled model (``mj_saveModel``): changes with any physics or contact setting."""
+        buf = np.zeros(mujoco.mj_sizeModel(self.model), dtype=np.uint8)
+        mujoco.mj_saveModel(self.model, None, buf)
+        return hashlib.sha256(buf.tobytes()).hexdigest()
 
     def close(self) -> None:
         """Stop the worker threads."""

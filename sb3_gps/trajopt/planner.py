@@ -12,6 +12,7 @@ from __future__ import annotations
 import logging
 import time
 from dataclasses import dataclass, replace
+from typing import Any
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -22,6 +23,7 @@ from sb3_gps.dynamics.base import Array, Dynamics
 from sb3_gps.trajopt.controller import LinearGaussianController
 from sb3_gps.trajopt.ilqg import ILQG, ILQGResult, ILQGSettings
 from sb3_gps.trajopt.mpc import MPC, MPCResult
+from sb3_gps.trajopt.plan_cache import array_digest
 
 logger = logging.getLogger(__name__)
 
@@ -144,6 +146,27 @@ class TrajectoryPlanner:
             planner.initial_guess = np.sin(2 * np.pi * 0.6 * t - phase)
             return planner
         return cls(dynamics, cost, temperature=temperature, ilqg_settings=ilqg_settings)
+
+    def fingerprint(self) -> dict[str, Any]:
+        """The settings that determine :meth:`plan`'s result, as JSON-able values (for
+        :class:`~sb3_gps.trajopt.plan_cache.PlanKey`): both stages' constants, the refinement's temperature and
+        the digest of the first window's initial guess."""
+        mpc = self.mpc
+        return {
+            "mpc": {
+                "horizon": mpc.horizon,
+                "iterations_per_step": mpc.iterations_per_step,
+                "initial_iterations": mpc.initial_iterations,
+                "cost_for_window": None if mpc.cost_for_window is None else repr(mpc.cost_for_window),
+                "ilqg": repr(mpc.ilqg_settings),
+            },
+            "refine": {
+                "iterations": self.refine_iterations,
+                "temperature": self._refiner.temperature,
+                "ilqg": repr(self._refiner.settings),
+            },
+            "initial_guess": array_digest(self.initial_guess),
+        }
 
     def default_initial_guess(self) -> Array | None:
         """The initial guess for the first MPC window that :meth:`for_env` chose, or ``None`` (zeros)."""
