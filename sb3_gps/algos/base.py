@@ -392,9 +392,12 @@ class GuidedPolicySearch(BaseAlgorithm):
 
     # ------------------------------------------------------------------ sampling
     def _sample(self, controller: LinearGaussianController, x0: Array, n: int) -> tuple[Array, Array]:
-        """``n`` rollouts of a trajectory distribution on the true dynamics (counted in ``num_timesteps``)."""
+        """``n`` rollouts of a trajectory distribution on the true dynamics (counted in ``num_timesteps``), with
+        the env's motor noise if it has any (:meth:`~sb3_gps.dynamics.mujoco.MujocoDynamics.draw_motor_noise`)."""
+        dyn = self._dyn()
         noise = controller.sample_noise(self.rng, (n,))
-        X, U = self._dyn().rollout_feedback(np.broadcast_to(x0, (n, x0.shape[0])).copy(), controller, noise)
+        motor = dyn.draw_motor_noise(self.rng, n, self.horizon)
+        X, U = dyn.rollout_feedback(np.broadcast_to(x0, (n, x0.shape[0])).copy(), controller, noise, motor)
         self._pending_steps += n * self.horizon
         return np.asarray(X), np.asarray(U)
 
@@ -423,7 +426,8 @@ class GuidedPolicySearch(BaseAlgorithm):
         dyn, T = self._dyn(), self.horizon
         x0 = np.repeat(np.asarray(starts, dtype=np.float64), n, axis=0)
         noise = None if deterministic else self.rng.standard_normal((x0.shape[0], T, dyn.nu))
-        X, U = dyn.rollout_feedback(x0, PolicyOnStates(self.policy, dyn, T), noise)
+        motor = dyn.draw_motor_noise(self.rng, x0.shape[0], T)  # the env's noise even for the policy's mean
+        X, U = dyn.rollout_feedback(x0, PolicyOnStates(self.policy, dyn, T), noise, motor)
         self._pending_steps += x0.shape[0] * T
         C = starts.shape[0]
         return np.asarray(X).reshape(C, n, T + 1, -1), np.asarray(U).reshape(C, n, T, -1)

@@ -79,7 +79,9 @@ class TBDP(GuidedPolicySearch):
         """One deterministic rollout of the lookup policy from every condition: ``[C, T + 1, nx]``, ``[C, T, nu]``."""
         dyn = self._dyn()
         X, U = dyn.rollout_feedback(
-            self.conditions.copy(), _TableOnStates(self._require_table(), dyn.obs, self.horizon)
+            self.conditions.copy(),
+            _TableOnStates(self._require_table(), dyn.obs, self.horizon),
+            motor_noise=dyn.draw_motor_noise(self.rng, len(self.conditions), self.horizon),
         )
         self._pending_steps += len(self.conditions) * self.horizon
         return np.asarray(X), np.asarray(U)

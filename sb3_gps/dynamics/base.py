@@ -86,6 +86,18 @@ class Dynamics(Protocol):
 
 
 @runtime_checkable
+class NoisyMotors(Protocol):
+    """An env whose actuators add noise to the commanded action (e.g. the thesis models,
+    :mod:`sb3_gps.envs.thesis_models`); :class:`~sb3_gps.dynamics.mujoco.MujocoDynamics` reads it so that the
+    GPS classes' sample rollouts see the same noise as ``env.step``."""
+
+    @property
+    def motor_noise_std(self) -> Array:
+        """Standard deviation ``[nu]`` of the Gaussian noise added to each commanded action (control units)."""
+        ...
+
+
+@runtime_checkable
 class FeedbackPolicy(Protocol):
     """A time-indexed feedback policy ``u_t = pi_t(x_t, noise_t)`` over a fixed number of steps.
 

@@ -31,7 +31,7 @@ import mujoco
 import numpy as np
 from mujoco import rollout as mj_rollout
 
-from sb3_gps.dynamics.base import as_policy_list
+from sb3_gps.dynamics.base import NoisyMotors, as_policy_list
 from sb3_gps.dynamics.tangent import Array, JointLayout
 
 if TYPE_CHECKING:
@@ -105,6 +105,12 @@ class MujocoDynamics:
         lower = np.where(limited, model.actuator_ctrlrange[:, 0], -np.inf)
         upper = np.where(limited, model.actuator_ctrlrange[:, 1], np.inf)
         self._bounds: tuple[Array, Array] | None = (lower, upper) if limited.any() else None
+        std = np.asarray(unwrapped.motor_noise_std, dtype=np.float64) if isinstance(unwrapped, NoisyMotors) else None
+        if std is not None and std.shape != (self._nu,):
+            raise ValueError(f"the env's motor_noise_std must have shape [nu={self._nu}], got {std.shape}")
+        #: The env's motor noise std ``[nu]`` (:class:`~sb3_gps.dynamics.base.NoisyMotors`), or ``None``:
+        #: :meth:`draw_motor_noise` draws it for the sample rollouts; the other methods never add it.
+        self.motor_noise_std: Array | None = std if std is not None and np.any(std > 0.0) else None
 
         # Offsets of qpos/qvel/act inside MuJoCo's full-physics state vector (its order is fixed by the
         # mjtState bit order: time, qpos, qvel, act, ...).
@@ -156,6 +162,18 @@ class MujocoDynamics:
         else:
             raise TypeError(f"expected an env id or a gymnasium.Env, got {type(env_or_id).__name__}.")
         return cls(env, n_threads=n_threads)
+
+    def draw_motor_noise(self, rng: np.random.Generator, n: int, T: int) -> Array | None:
+        """Motor noise ``[n, T, nu]`` (control units) for ``n`` sample rollouts, or ``None`` if the env has
+        none (then nothing is drawn, so the generator's sequence is that of a noise-free env).
+
+        :param rng: the run's generator.
+        :param n: rollouts.
+        :param T: steps.
+        """
+        if self.motor_noise_std is None:
+            return None
+        return self.motor_noise_std * rng.standard_normal((n, T, self.nu))
 
     def model_digest(self) -> str:
         """SHA-256 of the compiled model (``mj_saveModel``): changes with any physics or contact setting."""
@@ -413,7 +431,11 @@ class MujocoDynamics:
         return X[0] if single else X
 
     def rollout_feedback(
-        self, x0: Array, policy: FeedbackPolicy | Sequence[FeedbackPolicy], noise: Array | None = None
+        self,
+        x0: Array,
+        policy: FeedbackPolicy | Sequence[FeedbackPolicy],
+        noise: Array | None = None,
+        motor_noise: Array | None = None,
     ) -> tuple[Array, Array]:
         """Closed-loop rollout of a feedback policy, batched over leading dims of ``x0``.
 
@@ -428,6 +450,9 @@ class MujocoDynamics:
             once, on disjoint rows), or a sequence of policies, one per trajectory of a flat batch
             ``x0[N, nx]``.
         :param noise: standard-normal action noise ``[..., T, nu]`` passed to the policy, or ``None``.
+        :param motor_noise: noise ``[n, T, nu]`` (control units, :meth:`draw_motor_noise`) added to the
+            commanded actions before they are simulated, as noisy motors do; ``n`` is the flat batch size.
+            The returned actions stay the commanded ones (what the policy chose).
         :returns: states ``[..., T + 1, nx]`` and the commanded actions ``[..., T, nu]``.
         :raises ValueError: on inconsistent shapes or horizons.
         """
@@ -449,6 +474,11 @@ class MujocoDynamics:
         X[:, 0] = np.broadcast_to(x0, lead + (self.nx,)).reshape(n, self.nx)
         noise_f = None if noise is None else np.broadcast_to(noise, lead + (T, self.nu)).reshape(n, T, self.nu)
         warm = np.zeros((n, self.nv))
+        if motor_noise is not None:
+            motor_noise = np.asarray(motor_noise, dtype=np.float64)
+            if motor_noise.shape != (n, T, self.nu):
+                raise ValueError(f"motor_noise must have shape [n={n}, T={T}, nu={self.nu}], got {motor_noise.shape}")
+        applied = np.empty((n, self.nu))  # this step's commanded actions plus motor noise
 
         def simulate(worker: int, rows: range) -> None:
             if not rows:
@@ -463,7 +493,12 @@ class MujocoDynamics:
                 for pol, sl in groups:
                     u_t = pol.act(t, X[sl, t], None if noise_f is None else noise_f[sl, t])
                     U[sl, t] = np.broadcast_to(np.asarray(u_t, dtype=np.float64), (sl.stop - sl.start, self.nu))
-                self._step_items(X[:, t], U[:, t], warm, X[:, t + 1], warm, worker, rows)
+                if motor_noise is None:
+                    self._step_items(X[:, t], U[:, t], warm, X[:, t + 1], warm, worker, rows)
+                else:
+                    mine = slice(rows.start, rows.stop)
+                    applied[mine] = U[mine, t] + motor_noise[mine, t]
+                    self._step_items(X[:, t], applied, warm, X[:, t + 1], warm, worker, rows)
 
         self._parallel(n, simulate, min_per_thread=1)
         return X.reshape(lead + (T + 1, self.nx)), U.reshape(lead + (T, self.nu))

@@ -23,8 +23,10 @@ Motor noise: every ``env.step`` adds Gaussian noise of standard deviation ``moto
 env's generator (seeded by ``reset(seed=...)``). The thesis does not give the average torque of its gaits;
 ``average_control`` defaults to half the control range, which with ``motor_noise = 0.1`` is noise of 5 % of
 the range; pass the average ``|u|`` of a planned gait to match the thesis' definition. The noise acts in
-``env.step`` only: :class:`~sb3_gps.dynamics.mujoco.MujocoDynamics` (the GPS classes' simulator) steps the
-model without it. ``last_motor_noise`` holds the last step's noise.
+``env.step`` and in the GPS classes' sample rollouts: :class:`~sb3_gps.dynamics.mujoco.MujocoDynamics`
+reads :attr:`motor_noise_std` and adds noise drawn from the run's generator to the sample rollouts (the
+rollouts counted as env steps) only; finite differences, line searches, MPC and planning see the noise-free
+model, as the thesis' trajectory optimization does. ``last_motor_noise`` holds the last step's noise.
 """
 
 from __future__ import annotations
@@ -130,6 +132,11 @@ class _ThesisModel:
             average_control = 0.5 * (hi - lo) / 2.0
         self.motor = MotorNoise(motor_noise, average_control, nu)
         self.last_motor_noise: NDArray[np.float64] = np.zeros(nu)
+
+    @property
+    def motor_noise_std(self) -> NDArray[np.float64]:
+        """The motor noise's standard deviation ``[nu]`` (:class:`~sb3_gps.dynamics.base.NoisyMotors`)."""
+        return self.motor.std.copy()
 
     def do_simulation(self, ctrl: Any, n_frames: int) -> None:
         """The stock env's simulation (next in the MRO) of the commanded action plus this step's motor noise."""
