@@ -99,8 +99,8 @@ def _nan_policy_rollouts(model, monkeypatch, from_step=10):
     dyn = model.dynamics
     real = dyn.rollout_feedback
 
-    def rollout_feedback(x0, policy, noise=None):
-        X, U = real(x0, policy, noise)
+    def rollout_feedback(x0, policy, noise=None, motor_noise=None):
+        X, U = real(x0, policy, noise, motor_noise=motor_noise)
         if isinstance(policy, PolicyOnStates):
             X = X.copy()
             X[..., from_step:, :] = np.nan

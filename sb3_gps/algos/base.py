@@ -397,7 +397,7 @@ class GuidedPolicySearch(BaseAlgorithm):
         dyn = self._dyn()
         noise = controller.sample_noise(self.rng, (n,))
         motor = dyn.draw_motor_noise(self.rng, n, self.horizon)
-        X, U = dyn.rollout_feedback(np.broadcast_to(x0, (n, x0.shape[0])).copy(), controller, noise, motor)
+        X, U = dyn.rollout_feedback(np.broadcast_to(x0, (n, x0.shape[0])).copy(), controller, noise, motor_noise=motor)
         self._pending_steps += n * self.horizon
         return np.asarray(X), np.asarray(U)
 
@@ -427,7 +427,7 @@ class GuidedPolicySearch(BaseAlgorithm):
         x0 = np.repeat(np.asarray(starts, dtype=np.float64), n, axis=0)
         noise = None if deterministic else self.rng.standard_normal((x0.shape[0], T, dyn.nu))
         motor = dyn.draw_motor_noise(self.rng, x0.shape[0], T)  # the env's noise even for the policy's mean
-        X, U = dyn.rollout_feedback(x0, PolicyOnStates(self.policy, dyn, T), noise, motor)
+        X, U = dyn.rollout_feedback(x0, PolicyOnStates(self.policy, dyn, T), noise, motor_noise=motor)
         self._pending_steps += x0.shape[0] * T
         C = starts.shape[0]
         return np.asarray(X).reshape(C, n, T + 1, -1), np.asarray(U).reshape(C, n, T, -1)
