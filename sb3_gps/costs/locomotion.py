@@ -243,8 +243,10 @@ class LocomotionCost(BaseCost):
     :param upright_tangent_index: tangent index of its first rotational dof (a free joint's
         ``jnt_dofadr + 3``); rotations are local, i.e. ``q ⊕ e = q ⊗ exp(e)`` as in ``mj_integratePos``.
     :param max_velocity: ``v_max``, the forward velocity above which the one-sided over-speed penalty starts,
-        or ``None`` for none. A short-window planner can buy its velocity term down by leaning into a faster
-        gait than it can hold (Hopper-v5 ran from 1.3 up to 2.5 m/s and fell, measured); this caps it.
+        or ``None`` for none. Meant for short-window planners that run ever faster until they fall (the
+        replanning teacher on Hopper-v5 at ``v* = 1.3`` reached 2.5 m/s, measured). Measured so far it holds the
+        mean speed down, but on Hopper-v5 (``v_max = 1.6``) the teacher fell sooner than without it
+        (``benchmarks/results/teacher/README.md``), so it is off by default.
     :param overspeed_weight: ``w_o`` (needs ``max_velocity``).
     :param final_weight: scale of the final-state term.
     :param qpos_tangent_index: for every qpos entry its tangent index or ``-1`` (see
