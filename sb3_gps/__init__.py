@@ -19,6 +19,7 @@ from sb3_gps.algos import (  # noqa: E402  (after __version__, which it does not
     ConstrainedGPS,
     CostWeighted,
     DAgger,
+    MPCGuidedGPS,
     PolicyGradient,
     VariationalGPS,
 )
@@ -30,6 +31,7 @@ __all__ = [
     "ConstrainedGPS",
     "CostWeighted",
     "DAgger",
+    "MPCGuidedGPS",
     "PolicyGradient",
     "VariationalGPS",
     "__version__",

@@ -6,6 +6,7 @@ from sb3_gps.algos.cost_weighted import CostWeighted
 from sb3_gps.algos.dagger import DAgger
 from sb3_gps.algos.importance import ISGPS
 from sb3_gps.algos.matching import DistributionMatchingGPS
+from sb3_gps.algos.mpc_guided import MixingSchedule, MPCGuidedGPS
 from sb3_gps.algos.policy_gradient import PolicyGradient
 from sb3_gps.algos.policy_sampling import PolicySamplingSearch
 from sb3_gps.algos.tbdp import TBDP
@@ -20,6 +21,8 @@ __all__ = [
     "GuidedPolicySearch",
     "ISGPS",
     "IterationTimes",
+    "MPCGuidedGPS",
+    "MixingSchedule",
     "PolicyGradient",
     "PolicySamplingSearch",
     "VariationalGPS",

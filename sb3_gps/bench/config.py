@@ -70,6 +70,12 @@ class EvalSettings:
         ``training_start_noise_seed, training_start_noise_seed + 1, ...``.
     :param training_start_seed: the reset seed of the training start (0, the GPS classes' default).
     :param training_start_noise_seed: first reset seed of those episodes' noise.
+    :param keep_best_seeds: reset seeds on which every method's policy is judged during training to keep its
+        best one (:class:`~sb3_gps.callbacks.KeepBestPolicy`; default 2000..2004, apart from the training
+        conditions and ``seeds``); empty to evaluate the last policy. Its evaluations count as training time
+        and are made at most every ``keep_best_every_seconds`` (and at the end).
+    :param keep_best_every_seconds: least wall-clock between two best-policy evaluations, or ``None`` for
+        every collection phase.
 
     Periodic evaluations happen at the end of a collection phase (``on_rollout_end``: after a GPS iteration,
     after an SB3 rollout), when any of the set criteria is met. Their time is not counted as training time.
@@ -85,6 +91,8 @@ class EvalSettings:
     training_start_samples: int = 0
     training_start_seed: int = 0
     training_start_noise_seed: int = 5000
+    keep_best_seeds: tuple[int, ...] = tuple(range(2000, 2005))
+    keep_best_every_seconds: float | None = 120.0
 
     def __post_init__(self) -> None:
         if self.training_start_samples < 0:
@@ -95,7 +103,14 @@ class EvalSettings:
             raise ValueError(f"cost_horizon must be in [1, max_steps], got {self.cost_horizon}")
         if self.periodic_episodes < 0:
             raise ValueError(f"periodic_episodes must be >= 0, got {self.periodic_episodes}")
-        for name in ("periodic_every_seconds", "periodic_every_steps", "periodic_every_iterations"):
+        if set(self.keep_best_seeds) & set(self.seeds):
+            raise ValueError("keep_best_seeds overlap the evaluation seeds: the selection would leak into the result")
+        for name in (
+            "periodic_every_seconds",
+            "periodic_every_steps",
+            "periodic_every_iterations",
+            "keep_best_every_seconds",
+        ):
             v = getattr(self, name)
             if v is not None and not v > 0:
                 raise ValueError(f"{name} must be positive or None, got {v}")

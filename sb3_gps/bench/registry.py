@@ -17,7 +17,16 @@ from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.env_util import make_vec_env
 from stable_baselines3.common.vec_env import VecEnv, VecNormalize
 
-from sb3_gps.algos import ISGPS, TBDP, ConstrainedGPS, CostWeighted, DAgger, PolicyGradient, VariationalGPS
+from sb3_gps.algos import (
+    ISGPS,
+    TBDP,
+    ConstrainedGPS,
+    CostWeighted,
+    DAgger,
+    MPCGuidedGPS,
+    PolicyGradient,
+    VariationalGPS,
+)
 from sb3_gps.bench.config import (
     A2CHyperparams,
     Budget,
@@ -279,7 +288,14 @@ def _build_sac(run: RunSpec, tensorboard_log: str | None) -> BaseAlgorithm:
     )
 
 
+def _build_mpcgps(run: RunSpec, tensorboard_log: str | None) -> BaseAlgorithm:
+    return MPCGuidedGPS("MlpPolicy", run.env_id, **_common(run, tensorboard_log))
+
+
 register_algorithm(AlgoSpec("cgps", "gps", "ConstrainedGPS (thesis §5.4)", _gps_builder(ConstrainedGPS)))
+register_algorithm(
+    AlgoSpec("mpcgps", "gps", "MPCGuidedGPS: DAgger on a replanning soft-iLQG teacher (§5.2 adaptive)", _build_mpcgps)
+)
 register_algorithm(AlgoSpec("vgps", "gps", "VariationalGPS (thesis §5.3)", _gps_builder(VariationalGPS)))
 register_algorithm(
     AlgoSpec("isgps", "gps", "ISGPS, importance-sampled GPS (thesis §5.2)", _isgps_builder(ISGPSVariant()))
@@ -364,7 +380,7 @@ register_suite(
         name="vs-ppo",
         description="GPS vs SB3 PPO, SAC, A2C (rl-zoo3) on stock envs, equal wall-clock budget (45 min a run)",
         envs=STOCK_ENVS,
-        algos=(*GPS_ALGOS, "ppo", "sac", "a2c"),
+        algos=(*GPS_ALGOS, "mpcgps", "ppo", "sac", "a2c"),
         seeds=1,
         budget=Budget(wall_minutes=45.0),
     )

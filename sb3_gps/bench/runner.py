@@ -158,8 +158,10 @@ def execute_run(spec: RunSpec) -> dict[str, Any]:
             )
         return {**done, "skipped": True}
     import torch as th
+    from stable_baselines3.common.callbacks import BaseCallback
 
     from sb3_gps.bench.callbacks import BenchCallback, EvalWriters
+    from sb3_gps.callbacks import KeepBestPolicy
 
     run_dir = spec.run_dir
     if run_dir.exists():
@@ -179,7 +181,17 @@ def execute_run(spec: RunSpec) -> dict[str, Any]:
         total = UNBOUNDED_TIMESTEPS
         if algo.family == "sb3" and spec.budget.sim_steps is not None:
             total = spec.budget.sim_steps  # model-free: simulated steps are env steps
-        model.learn(total, callback=cb, tb_log_name="train")
+        callbacks: list[BaseCallback] = [cb]
+        keep: KeepBestPolicy | None = None
+        if spec.evaluation.keep_best_seeds:
+            keep = KeepBestPolicy(
+                spec.env_id,
+                seeds=spec.evaluation.keep_best_seeds,
+                max_steps=spec.evaluation.max_steps,
+                min_interval_s=spec.evaluation.keep_best_every_seconds,
+            )
+            callbacks.insert(0, keep)
+        model.learn(total, callback=callbacks, tb_log_name="train")
         train_s = cb.elapsed()  # periodic evaluations excluded, as in the budget
         if cb.stopped_by is None:
             cb.stopped_by = "total_timesteps"
@@ -217,6 +229,11 @@ def execute_run(spec: RunSpec) -> dict[str, Any]:
             "sim_steps": sim_steps(model),
             "iterations": iterations(model, cb.rollouts),
             "final": final.to_dict(),
+            "policy_kept": (
+                {"rule": "last"}
+                if keep is None
+                else {"rule": "best", "position": keep.best_iteration, "selection_return": keep.best_return}
+            ),
             "history": [asdict(p) for p in cb.history],
             "extra": extra,
             "host": platform.node(),
