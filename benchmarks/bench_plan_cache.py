@@ -33,7 +33,7 @@ def main() -> None:
         for seed in (0, 1):
             model = ConstrainedGPS("MlpPolicy", args.env, seed=seed, plan_cache=cache, **kw)
             t0 = time.perf_counter()
-            plans.append([c.to_arrays() for c in model._initial_controllers()])
+            plans.append([c.to_arrays() for c in model.initial_controllers()])
             times.append(time.perf_counter() - t0)
         assert model.plan_cache is not None
         hits = model.plan_cache.hits

@@ -337,6 +337,14 @@ class GuidedPolicySearch(BaseAlgorithm):
             version=sb3_gps.__version__,
         )
 
+    def initial_controllers(self) -> list[LinearGaussianController]:
+        """Plan the initial trajectory distribution of every condition (or read it from the plan cache) and
+        return it, without installing it or calibrating the temperature (what ``learn`` does first).
+
+        :return: one controller per condition.
+        """
+        return self._initial_controllers()
+
     def _calibrate_temperature(self, controllers: list[LinearGaussianController]) -> list[LinearGaussianController]:
         """Choose :attr:`temperature` so that the first distribution's median action std is
         :attr:`initial_action_std` (a fraction of half the control range), and rescale every distribution's

@@ -572,6 +572,11 @@ class LocomotionCost(BaseCost):
             lux=np.zeros((T, self._nu, self._ndx)),
         )
 
+    def __setstate__(self, state: dict[str, object]) -> None:
+        """Unpickle, giving costs pickled before the over-speed term existed (sb3-gps 0.1.0 models) that term
+        switched off."""
+        self.__dict__.update({"_max_velocity": None, "_overspeed_weight": 0.0, **state})
+
     def __repr__(self) -> str:
         return (
             f"LocomotionCost(v*={self._target_velocity}, w_v={self._velocity_weight}, "
