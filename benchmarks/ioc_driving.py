@@ -136,22 +136,22 @@ def make_learner(
     # From the linear solution w_r starts small: the linear cost alone already makes every Q_uu positive
     # definite, and a large w_r would first pull the weights away from it.
     reg_init = 1.0 if warm_start is None else GP_REG_INIT_WARM
-    if quick:
-        return LocalIOC(
-            dynamics,
-            state,
-            "gp",
-            linear_features=[*state, *actions],
-            init_weights=warm_start,
-            reg_init=reg_init,
-            min_decrease=0.5,
-            max_iter=30,
-            max_restarts=1,
-            reg_tol=1e-2,
-            max_inducing=20,
+    settings: dict[str, Any] = (
+        dict(max_iter=30, max_restarts=1, reg_tol=1e-2, max_inducing=20)
+        if quick
+        # Looser tolerances than LocalIOC's defaults and few inducing points: one GP objective evaluation
+        # over 16 x 130 steps costs O(n) in them, and the Table 4.1 statistics do not resolve the last digits.
+        else dict(
+            gtol=1e-5,
+            ftol=1e-8,
+            max_iter=GP_MAX_ITER,
+            max_restarts=GP_MAX_RESTARTS,
+            max_inducing=GP_INDUCING,
+            max_rounds=GP_MAX_ROUNDS,
+            reg_tol=GP_REG_TOL,
+            gp_noise=GP_NOISE,
         )
-    # Looser tolerances than LocalIOC's defaults and few inducing points: one GP objective evaluation over
-    # 16 x 130 steps costs O(n) in them, and the Table 4.1 statistics do not resolve the last digits.
+    )
     return LocalIOC(
         dynamics,
         state,
@@ -160,14 +160,7 @@ def make_learner(
         init_weights=warm_start,
         reg_init=reg_init,
         min_decrease=0.5,
-        gtol=1e-5,
-        ftol=1e-8,
-        max_iter=GP_MAX_ITER,
-        max_restarts=GP_MAX_RESTARTS,
-        max_inducing=GP_INDUCING,
-        max_rounds=GP_MAX_ROUNDS,
-        reg_tol=GP_REG_TOL,
-        gp_noise=GP_NOISE,
+        **settings,
     )
 
 
