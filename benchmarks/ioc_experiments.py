@@ -8,7 +8,8 @@ Subcommands (each writes ``runs.csv``, PNG plots and ``summary.md`` into ``--out
 * ``fig45``: the 2-link arm with the 5x5 end-effector Gaussian grid vs the end-effector position features,
   linear and GP local IOC (plus MaxEnt and OptV on the grid features), globally optimal examples (Figure 4.5).
 * ``driving``: highway driving (§4.6.4): three driving styles learned by GP and linear local IOC, Table 4.1,
-  Fig. 4.7 and a GIF per style (``benchmarks/ioc_driving.py``; outputs in ``benchmarks/results/ioc/driving/``).
+  Fig. 4.7 and a GIF per style (:mod:`sb3_gps.bench.ioc_driving`, also ``sb3-gps-bench ioc-driving``; outputs in
+  ``benchmarks/results/ioc/driving/``).
 * ``fig46``: arms with 2..8 links, a fixed number of globally optimal examples, linear and GP local IOC: cost
   loss and fit wall time per link count (Figure 4.6).
 
@@ -646,8 +647,10 @@ def build_parser() -> argparse.ArgumentParser:
         "fig45": ("2-link arm, grid vs end-effector position features", [4, 8, 16, 32], ALL_METHODS),
         "fig46": ("arm with 2..8 links, fixed number of examples", [16], LOCAL_METHODS),
     }
-    # Listed for --help only: main() hands ``driving`` and its options to benchmarks/ioc_driving.py.
-    sub.add_parser("driving", help="highway driving styles, Table 4.1 and Fig. 4.7 (benchmarks/ioc_driving.py)")
+    # Listed for --help only: main() hands ``driving`` and its options to sb3_gps.bench.ioc_driving.
+    sub.add_parser(
+        "driving", help="highway driving styles, Table 4.1 and Fig. 4.7 (sb3_gps.bench.ioc_driving; `driving -h`)"
+    )
     for name, (help_text, counts, methods) in specs.items():
         p = sub.add_parser(name, help=help_text)
         if name == "fig46":
@@ -717,19 +720,13 @@ def parse_config(argv: Sequence[str] | None = None) -> tuple[Config, bool]:
 
 
 def run_driving(argv: Sequence[str]) -> None:
-    """The ``driving`` subcommand: ``benchmarks/ioc_driving.py``'s experiment with the options ``argv``.
+    """The ``driving`` subcommand: :mod:`sb3_gps.bench.ioc_driving`'s experiment with the options ``argv``.
 
     :param argv: the options after ``driving``.
     """
-    import importlib.util
+    from sb3_gps.bench.ioc_driving import main as driving_main
 
-    path = Path(__file__).with_name("ioc_driving.py")
-    spec = importlib.util.spec_from_file_location("ioc_driving", path)
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module
-    spec.loader.exec_module(module)
-    module.main(list(argv))
+    driving_main(list(argv))
 
 
 def main(argv: Sequence[str] | None = None) -> list[Run]:

@@ -1,24 +1,38 @@
-"""Smoke test of the driving experiment (``benchmarks/ioc_experiments.py driving``) at toy sizes."""
+"""Smoke test of the driving experiment at toy sizes, through each of its entry points.
+
+``sb3-gps-bench ioc-driving`` (:mod:`sb3_gps.bench.cli`), ``benchmarks/ioc_experiments.py driving`` and
+``benchmarks/ioc_driving.py`` all run :mod:`sb3_gps.bench.ioc_driving`. One quick run through the CLI (a
+module-scoped fixture) serves the tests of its outputs, of the script's rerun on its demos and of the thin
+script's ``--report-only``.
+"""
 
 from __future__ import annotations
 
 import csv
 import importlib.util
 import json
+import logging
 import os
+import shutil
 import sys
+from collections.abc import Callable
 from pathlib import Path
 from types import ModuleType
 
 import pytest
 
+from sb3_gps.bench import cli, ioc_driving
+
 os.environ.setdefault("SDL_VIDEODRIVER", "offscreen")
 
-SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "ioc_experiments.py"
+BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
+STYLES = ("aggressive", "evasive", "tailgater")
+QUICK = ["--n-train", "2", "--n-holdout", "1", "--horizon", "20", "--models", "linear", "gp", "--quick"]
 
 
-def _load() -> ModuleType:
-    spec = importlib.util.spec_from_file_location("ioc_experiments_driving_test", SCRIPT)
+def _load(name: str) -> ModuleType:
+    """A script of ``benchmarks/``, loaded from its file (they are not a package)."""
+    spec = importlib.util.spec_from_file_location(f"{name}_driving_test", BENCHMARKS / f"{name}.py")
     assert spec is not None and spec.loader is not None
     module = importlib.util.module_from_spec(spec)
     sys.modules[spec.name] = module  # dataclasses look their module up there
@@ -26,14 +40,39 @@ def _load() -> ModuleType:
     return module
 
 
+def _via_cli(argv: list[str]) -> object:
+    return cli.main(["ioc-driving", *argv])
+
+
+def _via_experiments_script(argv: list[str]) -> object:
+    return _load("ioc_experiments").main(["driving", *argv])
+
+
+def _via_driving_script(argv: list[str]) -> object:
+    return _load("ioc_driving").main(argv)
+
+
+ENTRY_POINTS: dict[str, Callable[[list[str]], object]] = {
+    "cli": _via_cli,
+    "ioc_experiments.py": _via_experiments_script,
+    "ioc_driving.py": _via_driving_script,
+}
+
+
+@pytest.fixture(scope="module")
+def quick_run(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    """The output folder of one quick run of ``sb3-gps-bench ioc-driving`` (all styles, both models)."""
+    out = tmp_path_factory.mktemp("ioc-driving") / "driving"
+    assert cli.main(["ioc-driving", *QUICK, "--out", str(out)]) == 0
+    return out
+
+
 @pytest.mark.slow
-def test_driving_subcommand_writes_its_outputs(tmp_path: Path) -> None:
-    out = tmp_path / "driving"
-    args = ["driving", "--n-train", "2", "--n-holdout", "1", "--horizon", "20", "--models", "linear", "gp", "--quick"]
-    args += ["--out", str(out)]
-    assert _load().main(args) == []
+def test_cli_subcommand_writes_its_outputs(quick_run: Path) -> None:
+    out = quick_run
     results = json.loads((out / "results.json").read_text())
-    assert set(results["styles"]) == {"aggressive", "evasive", "tailgater"}
+    assert set(results["styles"]) == set(STYLES)
+    assert results["settings"]["n_train"] == 2 and results["settings"]["horizon_steps"] == 20
     for entry in results["styles"].values():
         model = entry["models"]["linear"]
         assert "error" not in entry["models"]["gp"]
@@ -46,21 +85,69 @@ def test_driving_subcommand_writes_its_outputs(tmp_path: Path) -> None:
     assert "| aggressive | learned (GP) |" in table and "|  | learned (linear) |" in table
     assert (out / "fig47_linear.png").stat().st_size > 1000 and (out / "fig47_gp.png").stat().st_size > 1000
     assert sorted(p.name for p in (out / "demos").iterdir()) == sorted(
-        f"{s}_{k}.npz" for s in ("aggressive", "evasive", "tailgater") for k in ("train", "holdout")
+        f"{s}_{k}.npz" for s in STYLES for k in ("train", "holdout")
     )
-    gifs = sorted(p.name for p in out.glob("*.gif"))
-    assert gifs == ["aggressive.gif", "evasive.gif", "tailgater.gif"]
-    # A second run reads the demos back instead of driving them again, and gives the same table.
-    first = (out / "table.md").read_text()
-    _load().main([*args, "--no-gif"])
-    assert (out / "table.md").read_text() == first
-    # --report-only rebuilds the checks and tables from results.json alone.
-    (out / "table.md").unlink()
-    _load().main(["driving", "--report-only", "--out", str(out)])
-    assert (out / "table.md").read_text() == first
+    assert sorted(p.name for p in out.glob("*.gif")) == [f"{s}.gif" for s in STYLES]
 
 
-def test_unknown_style_is_rejected(tmp_path: Path) -> None:
+@pytest.mark.slow
+def test_script_rerun_reads_the_demos_back_and_gives_the_same_table(
+    quick_run: Path, tmp_path: Path, caplog: pytest.LogCaptureFixture, capsys: pytest.CaptureFixture[str]
+) -> None:
+    out = tmp_path / "driving"
+    shutil.copytree(quick_run / "demos", out / "demos")
+    caplog.set_level(logging.INFO, logger=ioc_driving.__name__)
+    assert _via_experiments_script([*QUICK, "--no-gif", "--out", str(out)]) == []
+    read = [r.getMessage() for r in caplog.records if "demos read from" in r.getMessage()]
+    assert len(read) == 2 * len(STYLES)  # training and holdout demos of each style, none driven again
+    first = (quick_run / "table.md").read_text()
+    assert (out / "table.md").read_text() == first
+    assert first in capsys.readouterr().out
+    assert not list(out.glob("*.gif"))
+
+
+@pytest.mark.slow
+def test_report_only_rebuilds_the_table_from_results_json(quick_run: Path, tmp_path: Path) -> None:
+    shutil.copy(quick_run / "results.json", tmp_path / "results.json")
+    results = _via_driving_script(["--report-only", "--out", str(tmp_path)])
+    assert isinstance(results, dict) and set(results["styles"]) == set(STYLES)
+    assert (tmp_path / "table.md").read_text() == (quick_run / "table.md").read_text()
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["results.json", "stats.csv", "table.md"]
+
+
+@pytest.mark.parametrize("entry", ENTRY_POINTS, ids=str)
+def test_unknown_style_is_rejected(entry: str, tmp_path: Path) -> None:
     with pytest.raises(ValueError, match="unknown driving style 'calm'"):
-        _load().main(["driving", "--styles", "calm", "--out", str(tmp_path)])
+        ENTRY_POINTS[entry](["--styles", "calm", "--out", str(tmp_path)])
     assert not any(tmp_path.iterdir())
+
+
+def test_missing_plotting_packages_name_the_bench_extra(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    monkeypatch.setitem(sys.modules, "imageio", None)  # None in sys.modules: the import raises ImportError
+    with pytest.raises(ModuleNotFoundError, match=r"needs imageio .*pip install sb3-gps\[bench\]"):
+        _via_cli(["--styles", "evasive", "--out", str(tmp_path / "out")])
+    assert not any(tmp_path.iterdir())
+    monkeypatch.setitem(sys.modules, "matplotlib", None)
+    with pytest.raises(ModuleNotFoundError, match=r"needs matplotlib .*pip install sb3-gps\[bench\]"):
+        _via_cli(["--no-gif", "--out", str(tmp_path / "out")])
+    assert not any(tmp_path.iterdir())
+
+
+def test_cli_subcommand_has_exactly_the_experiments_options(capsys: pytest.CaptureFixture[str]) -> None:
+    with pytest.raises(SystemExit) as exc:
+        cli.main(["ioc-driving", "--help"])
+    assert exc.value.code == 0
+    help_text = " ".join(capsys.readouterr().out.split())  # argparse wraps the help lines
+    options = {o for a in ioc_driving.build_parser()._actions for o in a.option_strings}
+    assert {"--styles", "--models", "--quick", "--out", "--report-only"} <= options
+    for option in options:
+        assert option in help_text
+    assert str(ioc_driving.DEFAULT_OUT) in help_text and "relative to the working directory" in help_text
+    with pytest.raises(SystemExit) as exc:
+        cli.main(["ioc-driving", "--no-such-option"])
+    assert exc.value.code == 2
+
+
+def test_list_mentions_the_driving_experiment(capsys: pytest.CaptureFixture[str]) -> None:
+    assert cli.main(["list"]) == 0
+    assert "ioc-driving" in capsys.readouterr().out

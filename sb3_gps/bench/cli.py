@@ -1,4 +1,7 @@
-"""The ``sb3-gps-bench`` command (also ``python -m sb3_gps.bench``): ``list``, ``run`` and ``report``.
+"""The ``sb3-gps-bench`` command (also ``python -m sb3_gps.bench``): ``list``, ``run``, ``report`` and ``ioc-driving``.
+
+``run`` and ``report`` are the GPS-vs-baselines suites; ``ioc-driving`` is the local IOC highway driving
+experiment of thesis §4.6.4 (Table 4.1, Fig. 4.7; :mod:`sb3_gps.bench.ioc_driving`, ``ioc-driving -h``).
 
 Examples::
 
@@ -7,6 +10,7 @@ Examples::
     sb3-gps-bench run vs-ppo --envs Swimmer-v5 --algos cgps ppo --seeds 2 --budget-minutes 45 --jobs 2
     sb3-gps-bench run vs-ppo --executor ray          # on the Ray cluster this machine is part of
     sb3-gps-bench report runs/bench
+    sb3-gps-bench ioc-driving --models gp linear --out runs/ioc-driving
 """
 
 from __future__ import annotations
@@ -19,10 +23,13 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
+from sb3_gps.bench import ioc_driving
 from sb3_gps.bench.config import Budget, RunSpec
 from sb3_gps.bench.registry import ALGORITHMS, SUITES
 
 logger = logging.getLogger(__name__)
+
+IOC_DRIVING_HELP = "local IOC of three highway driving styles (thesis §4.6.4): Table 4.1, Fig. 4.7 and GIFs"
 
 
 def _parser() -> argparse.ArgumentParser:
@@ -65,6 +72,15 @@ def _parser() -> argparse.ArgumentParser:
     rep = sub.add_parser("report", help="table, CSV/JSON summaries and figures from finished runs")
     rep.add_argument("dir", type=Path)
     rep.add_argument("--to", type=Path, default=None, help="output folder (default DIR/report)")
+    # The experiment's own option list, so that the CLI and benchmarks/ioc_driving.py cannot drift apart.
+    ioc_driving.build_parser(
+        sub.add_parser(
+            "ioc-driving",
+            help=IOC_DRIVING_HELP,
+            description=ioc_driving.__doc__,
+            formatter_class=argparse.RawDescriptionHelpFormatter,
+        )
+    )
     return p
 
 
@@ -91,6 +107,8 @@ def cmd_list() -> int:
         _write(f"  {a.name:<12} [{a.family}] {a.description}")
     envs = sorted({e for s in SUITES.values() for e in s.envs})
     _write(f"Envs: {', '.join(envs)}")
+    _write("Experiments:")
+    _write(f"  {'ioc-driving':<12} {IOC_DRIVING_HELP} (sb3-gps-bench ioc-driving -h)")
     return 0
 
 
@@ -169,11 +187,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     """
     args = _parser().parse_args(argv)
     if not logging.getLogger().handlers:
-        logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(name)s: %(message)s")
+        # ioc-driving reports its progress (demos, fits, plans; minutes each) at INFO, as its script does.
+        level = logging.INFO if args.command == "ioc-driving" else logging.WARNING
+        logging.basicConfig(level=level, format="%(asctime)s %(name)s: %(message)s")
     if args.command == "list":
         return cmd_list()
     if args.command == "run":
         return cmd_run(args)
+    if args.command == "ioc-driving":
+        ioc_driving.execute(args)
+        return 0
     return cmd_report(args)
 
 

@@ -1,0 +1,619 @@
+"""Thesis §4.6.4 / Table 4.1 / Fig. 4.7: local IOC of three driving styles on ``sb3_gps/Driving-v0``.
+
+One command, with the same options everywhere (:func:`build_parser`)::
+
+    sb3-gps-bench ioc-driving [options]          # installed: pip install sb3-gps[bench]
+    python -m sb3_gps.bench ioc-driving [options]
+    benchmarks/ioc_experiments.py driving [options]  # in a checkout; or benchmarks/ioc_driving.py [options]
+
+Per style (aggressive, evasive, tailgater):
+
+1. the style's synthetic driver (:class:`~sb3_gps.envs.driving.StyleDemonstrator`, a hidden cost that is not a
+   weighting of the learner's features, small action noise) drives 16 training and 16 holdout examples of
+   13 s (130 steps of 0.1 s) from random starts in one fixed traffic scenario;
+2. local IOC learns a linear cost (§4.4) and a GP cost (§4.5: a GP over the state features plus all features
+   linearly, a residual GP warm-started from the linear solution; :func:`make_learner`) from the training
+   examples alone;
+3. paths optimal under each learned cost (best iLQG optimum of the same cost-free initializations the
+   demonstrator uses) are planned from the holdout starts and compared with the holdout demos by the
+   Table 4.1 statistics (:mod:`sb3_gps.envs.driving.evaluation`);
+4. a style check classifies each learned cost's paths by the nearest holdout statistics.
+
+Outputs in ``--out`` (default ``benchmarks/results/ioc/driving/``, relative to the working directory):
+``table.md`` (Table 4.1 layout plus the
+acceptance checks), ``stats.csv`` (one row per style and path set), ``results.json`` (statistics, checks,
+learned weights, timings, settings), ``fig47_<model>.png`` (top-down maps of each learned cost around the
+other cars), ``<style>.gif`` (one learned GP path per style) and ``demos/<style>_{train,holdout}.npz``.
+The table is also printed. The figures and GIFs need matplotlib and imageio (the ``bench`` extra).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import importlib
+import io
+import json
+import logging
+import os
+import sys
+import tempfile
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from numpy.typing import ArrayLike
+
+from sb3_gps.costs.base import Array, Cost
+from sb3_gps.envs.driving import (
+    CAR_LENGTH,
+    CAR_WIDTH,
+    STYLES,
+    DrivingDemos,
+    DrivingDynamics,
+    PathStats,
+    Scenario,
+    StyleDemonstrator,
+    check_style,
+    classify_style,
+    driving_action_features,
+    driving_state_features,
+    path_stats,
+    plan_path,
+    sample_initial_states,
+    within_tolerance,
+)
+from sb3_gps.ioc import IOCOptimizationError, LocalIOC
+
+logger = logging.getLogger(__name__)
+
+DEFAULT_OUT = Path("benchmarks/results/ioc/driving")
+MODELS = ("gp", "linear")
+MODEL_LABELS = {"gp": "learned (GP)", "linear": "learned (linear)", "holdout": "holdout demos"}
+# The GP fit: inducing points (evenly subsampled demo steps), L-BFGS-B iterations and restarts per
+# augmented-Lagrangian round (few: the fit starts at the linear solution, and one objective evaluation costs
+# ~0.4 s), the first regularizer weight tried from that warm start, and the kernel's input noise s2.
+GP_INDUCING = 50
+GP_MAX_ITER = 40
+GP_MAX_RESTARTS = 1
+GP_REG_INIT_WARM = 1e-3
+# s2 = 0.3: on the aggressive demos (8 holdout starts) 0.1 let the GP lower the cost of speeding and of
+# passing close to cars (10.6 s behind, 15.0 s in front over 16 paths against 3.6 s and 4.7 s), and 1.0
+# shrank the GP outputs to |y| < 0.003, i.e. back to the linear cost.
+GP_NOISE = 0.3
+# The regularizer tolerance relative to the learned cost's scale, and the round limit: from the warm start
+# w_r is small from the first round on, and each round costs minutes.
+GP_REG_TOL = 1e-4
+GP_MAX_ROUNDS = 8
+
+
+def require_bench_extra(gif: bool = True) -> None:
+    """Check that the plotting packages of the ``bench`` extra import, before anything is computed or written.
+
+    :param gif: also check imageio (the GIFs).
+    :raises ModuleNotFoundError: naming the missing package and ``pip install sb3-gps[bench]``.
+    """
+    for name in ("matplotlib", "imageio") if gif else ("matplotlib",):
+        try:
+            importlib.import_module(name)
+        except ImportError as exc:
+            raise ModuleNotFoundError(
+                f"the driving experiment needs {name} for its figures: pip install sb3-gps[bench]", name=name
+            ) from exc
+
+
+def _atomic_write(path: Path, writer: Callable[[Any], None], binary: bool = False) -> None:
+    """Write a file through a temporary file in the same folder, renamed into place.
+
+    :param path: the target.
+    :param writer: called with the open temporary file.
+    :param binary: open it in binary mode.
+    """
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=".tmp-", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb" if binary else "w", newline=None if binary else "") as fh:
+            writer(fh)
+        os.chmod(tmp, 0o644)  # mkstemp's 0600 would make results unreadable to others
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+
+
+def make_learner(
+    model: str,
+    dynamics: DrivingDynamics,
+    scenario: Scenario,
+    quick: bool = False,
+    warm_start: Array | None = None,
+) -> LocalIOC:
+    """The local IOC learner of one cost model.
+
+    The GP model is a residual GP: its linear part holds the state features too (§4.5's ``w^T f_l``), so
+    that the cost extrapolates linearly away from the demos, where the zero-mean GP term reverts to 0, and
+    the GP models what the linear features miss. Started from the linear IOC's weights (``warm_start``)
+    with ``y = 0``, it begins at the linear solution.
+
+    :param model: ``"gp"`` or ``"linear"``.
+    :param dynamics: the ego dynamics.
+    :param scenario: the traffic (the car-zone features move with it).
+    :param quick: smoke-test settings (few iterations, a loose regularizer tolerance); not for results.
+    :param warm_start: ``"gp"`` only: initial weights of its linear part (state then action features), e.g.
+        the linear IOC's; ``None`` starts from ones.
+    :return: the learner.
+    :raises ValueError: on an unknown model.
+    """
+    state, actions = driving_state_features(scenario), driving_action_features()
+    if model not in MODELS:
+        raise ValueError(f"unknown cost model {model!r}; available: {', '.join(MODELS)}")
+    if model == "linear":
+        if quick:
+            return LocalIOC(dynamics, [*state, *actions], min_decrease=0.5, max_iter=30, max_restarts=1, reg_tol=1e-2)
+        return LocalIOC(dynamics, [*state, *actions], min_decrease=0.5, gtol=1e-6, ftol=1e-9, max_iter=300)
+    # From the linear solution w_r starts small: the linear cost alone already makes every Q_uu positive
+    # definite, and a large w_r would first pull the weights away from it.
+    reg_init = 1.0 if warm_start is None else GP_REG_INIT_WARM
+    settings: dict[str, Any] = (
+        dict(max_iter=30, max_restarts=1, reg_tol=1e-2, max_inducing=20)
+        if quick
+        # Looser tolerances than LocalIOC's defaults and few inducing points: one GP objective evaluation
+        # over 16 x 130 steps costs O(n) in them, and the Table 4.1 statistics do not resolve the last digits.
+        else dict(
+            gtol=1e-5,
+            ftol=1e-8,
+            max_iter=GP_MAX_ITER,
+            max_restarts=GP_MAX_RESTARTS,
+            max_inducing=GP_INDUCING,
+            max_rounds=GP_MAX_ROUNDS,
+            reg_tol=GP_REG_TOL,
+            gp_noise=GP_NOISE,
+        )
+    )
+    return LocalIOC(
+        dynamics,
+        state,
+        "gp",
+        linear_features=[*state, *actions],
+        init_weights=warm_start,
+        reg_init=reg_init,
+        min_decrease=0.5,
+        **settings,
+    )
+
+
+def get_demos(style: str, scenario: Scenario, x0s: Array, T: int, seed: int, path: Path, noise: float) -> DrivingDemos:
+    """The style's demos from ``x0s``, read from ``path`` if it holds exactly those starts, else driven and saved.
+
+    :param style: the style.
+    :param scenario: the traffic.
+    :param x0s: initial states ``[N, 6]``.
+    :param T: steps.
+    :param seed: seed of the action noise.
+    :param path: the cache file.
+    :param noise: action noise standard deviation.
+    :return: the demos.
+    """
+    if path.exists():
+        demos = DrivingDemos.load(path)
+        if (
+            demos.scenario == scenario
+            and demos.style == style
+            and demos.horizon == T
+            and demos.obs.shape[0] == x0s.shape[0]
+            and np.allclose(demos.obs[:, 0], x0s)
+        ):
+            logger.info("%s: demos read from %s", style, path)
+            return demos
+    dem = StyleDemonstrator(style, scenario, noise_std=noise)
+    start = time.perf_counter()
+    pairs = dem.demonstrate(x0s, T, np.random.default_rng(seed))
+    logger.info("%s: %d demos driven in %.1fs", style, len(pairs), time.perf_counter() - start)
+    demos = DrivingDemos.from_pairs(pairs, scenario, style, dem.dynamics.dt)
+    demos.save(path)
+    return demos
+
+
+def cost_map(cost: Cost, scenario: Scenario, t: float, speed: float, car: int, grid: tuple[Array, Array]) -> Array:
+    """The learned per-step cost over ego positions around one car at time ``t`` (zero actions, heading 0).
+
+    :param cost: the cost.
+    :param scenario: the traffic.
+    :param t: time [s].
+    :param speed: ego speed [m/s].
+    :param car: index of the centred car.
+    :param grid: offsets ``(dx[nx], y[ny])``: longitudinal offsets from the car [m] and lateral positions [m].
+    :return: costs ``[ny, nx]``.
+    """
+    cx = scenario.car_positions(t)[car, 0]
+    DX, Y = np.meshgrid(grid[0], grid[1])
+    X = np.zeros(DX.shape + (2, 6))
+    X[..., 0] = (cx + DX)[..., None]
+    X[..., 1] = Y[..., None]
+    X[..., 3] = speed
+    X[..., 5] = t
+    X[..., 1, 5] = t  # a one-step trajectory; only its first (running) cost is used
+    return np.asarray(cost.value(X, np.zeros(DX.shape + (1, 2))))[..., 0]
+
+
+def plot_cost_maps(
+    costs: dict[str, Cost], scenario: Scenario, speeds: dict[str, float], t: float, car: int, path: Path, title: str
+) -> None:
+    """Fig. 4.7: one top-down cost map per style around ``car`` at time ``t`` (other cars drawn too).
+
+    :param costs: learned cost per style.
+    :param scenario: the traffic.
+    :param speeds: ego speed per style for the maps [m/s] (the holdout demos' mean).
+    :param t: time [s].
+    :param car: the centred car.
+    :param path: the PNG to write.
+    :param title: figure title.
+    """
+    import matplotlib
+
+    matplotlib.use("Agg")  # headless: the experiment runs on servers without a display
+    import matplotlib.pyplot as plt
+
+    dx = np.linspace(-40.0, 40.0, 161)
+    lo, hi = scenario.road_edges
+    y = np.linspace(lo, hi, 49)
+    fig, axes = plt.subplots(len(costs), 1, figsize=(8, 2.0 * len(costs) + 0.6), squeeze=False)
+    cars = scenario.car_positions(t)
+    cx = cars[car, 0]
+    for ax, (style, cost) in zip(axes[:, 0], costs.items(), strict=True):
+        c = cost_map(cost, scenario, t, speeds[style], car, (dx, y))
+        # Colour by rank-robust limits so one huge value (inside a car) does not wash out the map.
+        vmin, vmax = np.percentile(c, [2, 98])
+        im = ax.imshow(c, extent=(dx[0], dx[-1], y[-1], y[0]), aspect="auto", cmap="viridis", vmin=vmin, vmax=vmax)
+        for p in cars:
+            if abs(p[0] - cx) < 45.0:
+                ax.add_patch(
+                    plt.Rectangle(
+                        (p[0] - cx - CAR_LENGTH / 2, p[1] - CAR_WIDTH / 2),
+                        CAR_LENGTH,
+                        CAR_WIDTH,
+                        facecolor="none",
+                        edgecolor="white",
+                        lw=1.5,
+                    )
+                )
+        for yl in np.arange(scenario.n_lanes + 1) * scenario.lane_width - scenario.lane_width / 2:
+            ax.axhline(yl, color="w", lw=0.5, ls="--", alpha=0.6)
+        ax.set_xlim(dx[0], dx[-1])
+        ax.set_ylim(y[-1], y[0])
+        ax.set_title(f"{style} (ego at {speeds[style] * 3.6:.0f} km/h)", fontsize=9)
+        ax.set_ylabel("y [m]")
+        fig.colorbar(im, ax=ax, label="cost")
+    axes[-1, 0].set_xlabel("x relative to the centre car [m] (traffic drives to the right)")
+    fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    buf = io.BytesIO()
+    fig.savefig(buf, format="png", dpi=90)
+    plt.close(fig)
+    _atomic_write(path, lambda fh: fh.write(buf.getvalue()), binary=True)
+
+
+def write_gif(scenario: Scenario, X: Array, path: Path, every: int = 2, fps: int = 5) -> None:
+    """A GIF of one path, rendered with highway-env's graphics.
+
+    :param scenario: the traffic.
+    :param X: states ``[T + 1, 6]``.
+    :param path: the GIF to write.
+    :param every: keep every ``every``-th state.
+    :param fps: frames per second (``10 / every`` plays in real time at ``dt = 0.1``).
+    """
+    import imageio.v2 as imageio
+
+    from sb3_gps.envs.driving.render import HighwayRenderer
+
+    renderer = HighwayRenderer(scenario, width=480, scaling=4.0)
+    try:
+        frames: list[ArrayLike] = [renderer.frame(x) for x in X[::every]]
+    finally:
+        renderer.close()
+    buf = io.BytesIO()
+    imageio.mimsave(buf, frames, format="GIF", duration=1.0 / fps, loop=0)
+    _atomic_write(path, lambda fh: fh.write(buf.getvalue()), binary=True)
+
+
+def markdown_table(stats: dict[str, dict[str, PathStats]], checks: dict[str, dict[str, Any]]) -> str:
+    """Table 4.1's layout: per style the learned (GP, linear) and holdout statistics, plus the checks.
+
+    :param stats: ``stats[style][kind]`` for kinds ``"gp"``, ``"linear"``, ``"holdout"``.
+    :param checks: ``checks[style][model]`` with ``"within"`` (per-statistic booleans) and ``"classified"``.
+    :return: markdown.
+    """
+    lines = [
+        "| style | path | average speed | time behind | time in front | within tolerance | classified as |",
+        "|---|---|---|---|---|---|---|",
+    ]
+    for style, by_kind in stats.items():
+        first = True
+        for kind in ("gp", "linear", "holdout"):
+            if kind not in by_kind:
+                continue
+            s = by_kind[kind]
+            if kind == "holdout":
+                ok, cls = "", ""
+            else:
+                within = checks[style][kind]["within"]
+                ok = "yes" if all(within.values()) else "no (" + ", ".join(k for k, v in within.items() if not v) + ")"
+                cls = checks[style][kind]["classified"]
+            lines.append(
+                f"| {style if first else ''} | {MODEL_LABELS[kind]} | {s.speed_kmh:.1f} km/h | {s.time_behind:.1f} s | "
+                f"{s.time_front:.1f} s | {ok} | {cls} |"
+            )
+            first = False
+    return "\n".join(lines) + "\n"
+
+
+def report(
+    results: dict[str, Any],
+    stats: dict[str, dict[str, PathStats]],
+    styles: Sequence[str],
+    models: Sequence[str],
+    out: Path,
+) -> str:
+    """The acceptance checks, ``table.md``, ``stats.csv`` and ``results.json`` from the statistics.
+
+    :param results: the results dict (its ``"styles"`` entries get the checks, and a ``"summary"`` is set).
+    :param stats: ``stats[style][kind]`` for ``"holdout"`` and each fitted model.
+    :param styles: the styles.
+    :param models: the cost models.
+    :param out: the output folder.
+    :return: the table's markdown (with its header).
+    """
+    # Acceptance checks: tolerances against the style's own holdout, and nearest-holdout classification.
+    refs = {s: stats[s]["holdout"] for s in styles}
+    checks: dict[str, dict[str, Any]] = {s: {} for s in styles}
+    for style in styles:
+        for model in models:
+            if model not in stats[style]:
+                checks[style][model] = {"within": {"fit": False}, "classified": "-", "correct": False}
+                continue
+            within = within_tolerance(stats[style][model], refs[style])
+            cls = classify_style(stats[style][model], refs)
+            checks[style][model] = {"within": within, "classified": cls, "correct": cls == style}
+            results["styles"][style]["models"][model]["within_tolerance"] = within
+            results["styles"][style]["models"][model]["classified_as"] = cls
+    results["summary"] = {
+        model: {
+            "all_within_tolerance": all(all(checks[s][model]["within"].values()) for s in styles),
+            "all_classified_correctly": all(checks[s][model]["correct"] for s in styles),
+        }
+        for model in models
+    }
+    cfg = results["settings"]
+    n, seconds = cfg["n_holdout"], cfg["horizon_steps"] * cfg["dt"]
+    header = (
+        f"Table 4.1 layout: {n} holdout starts per style, {seconds:g} s each; times are totals over the {n} paths, "
+        "speeds their mean. Tolerance: speed within 5 %, times within 25 % or 1.5 s, whichever is larger.\n\n"
+    )
+    table = header + markdown_table(stats, checks)
+    _atomic_write(out / "table.md", lambda fh: fh.write(table))
+    rows = [
+        {"style": s, "path": kind, **stats[s][kind].as_dict()}
+        for s in styles
+        for kind in ("holdout", *models)
+        if kind in stats[s]
+    ]
+
+    def write_csv(fh: Any) -> None:
+        w = csv.DictWriter(fh, fieldnames=list(rows[0]))
+        w.writeheader()
+        w.writerows(rows)
+
+    _atomic_write(out / "stats.csv", write_csv)
+    _atomic_write(out / "results.json", lambda fh: json.dump(results, fh, indent=1))
+    return table
+
+
+def report_only(out: Path) -> str:
+    """Redo :func:`report` from an earlier run's ``results.json`` (no demos, fits or plans).
+
+    :param out: the output folder of that run.
+    :return: the table.
+    :raises SystemExit: if there is no ``results.json``.
+    """
+    path = out / "results.json"
+    if not path.exists():
+        raise SystemExit(f"--report-only needs {path} from an earlier run")
+    results = json.loads(path.read_text())
+    styles = list(results["styles"])
+    models = list(results["settings"]["models"])
+    stats: dict[str, dict[str, PathStats]] = {}
+    for style, entry in results["styles"].items():
+        stats[style] = {"holdout": PathStats(**entry["holdout"])}
+        for model, m in entry["models"].items():
+            if "stats" in m:
+                stats[style][model] = PathStats(**m["stats"])
+    return report(results, stats, styles, models, out)
+
+
+def run(args: argparse.Namespace) -> tuple[dict[str, Any], str]:
+    """The experiment (module docstring).
+
+    :param args: parsed options (:func:`build_parser`).
+    :return: the results dict written to ``results.json`` and the table written to ``table.md``.
+    :raises ValueError: on an unknown style, before anything is written.
+    :raises ModuleNotFoundError: without the ``bench`` extra's plotting packages, before anything is written.
+    """
+    styles = [check_style(s) for s in args.styles]  # before anything is written
+    require_bench_extra(gif=not args.no_gif)
+    out: Path = args.out
+    out.mkdir(parents=True, exist_ok=True)
+    scenario = Scenario.from_seed(args.scenario_seed)
+    dyn = DrivingDynamics()
+    T = args.horizon
+    rng = np.random.default_rng([args.seed, 0])
+    x_train = sample_initial_states(scenario, rng, args.n_train)
+    x_hold = sample_initial_states(scenario, rng, args.n_holdout)
+    stats: dict[str, dict[str, PathStats]] = {}
+    learned: dict[str, dict[str, Cost]] = {m: {} for m in args.models}
+    paths: dict[str, dict[str, list[tuple[Array, Array]]]] = {}
+    results: dict[str, Any] = {
+        "settings": {
+            "scenario_seed": args.scenario_seed,
+            "seed": args.seed,
+            "n_train": args.n_train,
+            "n_holdout": args.n_holdout,
+            "horizon_steps": T,
+            "dt": dyn.dt,
+            "action_noise": args.noise,
+            "models": list(args.models),
+            "gp": {
+                "form": "residual: GP over the state features plus all features linear, warm-started from linear",
+                "max_inducing": GP_INDUCING if not args.quick else 20,
+                "max_iter": GP_MAX_ITER if not args.quick else 30,
+                "max_restarts": GP_MAX_RESTARTS,
+                "reg_init_warm": GP_REG_INIT_WARM,
+                "input_noise": GP_NOISE,
+                "reg_tol": GP_REG_TOL,
+                "max_rounds": GP_MAX_ROUNDS,
+            },
+        },
+        "styles": {},
+    }
+    for k, style in enumerate(styles):
+        train = get_demos(style, scenario, x_train, T, 1000 + k, out / "demos" / f"{style}_train.npz", args.noise)
+        hold = get_demos(style, scenario, x_hold, T, 2000 + k, out / "demos" / f"{style}_holdout.npz", args.noise)
+        stats[style] = {"holdout": path_stats(hold.pairs(), scenario, dyn.dt)}
+        paths[style] = {}
+        entry: dict[str, Any] = {"holdout": stats[style]["holdout"].as_dict(), "models": {}}
+        logger.info("%s holdout: %s", style, stats[style]["holdout"])
+        # The linear fit first: its weights warm-start the GP's linear part (make_learner), and it is
+        # fitted for that even when only the GP is asked for.
+        warm: Array | None = None
+        warm_s = 0.0
+        order = ["linear"] if "gp" in args.models else []
+        order += [m for m in args.models if m not in order]
+        for model in order:
+            ioc = make_learner(model, dyn, scenario, args.quick, warm_start=warm if model == "gp" else None)
+            start = time.perf_counter()
+            try:
+                cost = ioc.fit(train.pairs())
+            except IOCOptimizationError as exc:  # recorded, and the other fits still run
+                logger.warning("%s %s: IOC failed: %s", style, model, exc)
+                entry["models"][model] = {"error": str(exc)}
+                continue
+            fit_s = time.perf_counter() - start
+            if model == "linear":
+                assert ioc.result_ is not None
+                warm, warm_s = ioc.result_.weights.copy(), fit_s
+                if model not in args.models:
+                    continue
+            start = time.perf_counter()
+            planned = [plan_path(dyn, cost, scenario, x0, T) for x0 in x_hold]
+            plan_s = time.perf_counter() - start
+            learned[model][style] = cost
+            paths[style][model] = [(p.X, p.U) for p in planned]
+            stats[style][model] = path_stats(paths[style][model], scenario, dyn.dt)
+            res = ioc.result_
+            assert res is not None
+            entry["models"][model] = {
+                "stats": stats[style][model].as_dict(),
+                "fit_seconds": fit_s,
+                "plan_seconds": plan_s,
+                "log_likelihood": res.log_likelihood,
+                "al_rounds": len(res.rounds),
+                "evaluations": int(sum(r.evaluations for r in res.rounds)),
+                "linear_weights": dict(zip(res.labels, res.weights.tolist(), strict=True)),
+            }
+            if res.gp is not None:
+                entry["models"][model]["gp_lambda"] = res.gp.lam.tolist()
+                entry["models"][model]["gp_y_range"] = [float(res.gp.y.min()), float(res.gp.y.max())]
+                entry["models"][model]["warm_start"] = "linear" if warm is not None else "ones"
+                entry["models"][model]["warm_start_fit_seconds"] = warm_s
+            logger.info("%s %s: %s (fit %.0fs, plan %.0fs)", style, model, stats[style][model], fit_s, plan_s)
+        results["styles"][style] = entry
+    table = report(results, stats, styles, list(args.models), out)
+    # Fig. 4.7 maps around one car in the middle lane at t = 6.5 s, ego at each style's holdout speed.
+    speeds = {s: stats[s]["holdout"].speed_kmh / 3.6 for s in styles}
+    mid = [j for j, c in enumerate(scenario.cars) if c.lane == scenario.n_lanes // 2]
+    car = mid[len(mid) // 2] if mid else 0
+    for model in args.models:
+        if set(learned[model]) != set(styles):
+            continue
+        plot_cost_maps(
+            learned[model],
+            scenario,
+            speeds,
+            6.5,
+            car,
+            out / f"fig47_{model}.png",
+            f"Fig. 4.7: costs {MODEL_LABELS[model]} around a car (white boxes: cars at t = 6.5 s)",
+        )
+    if not args.no_gif:
+        for style in styles:
+            shown = next((m for m in ("gp", "linear") if m in paths[style]), None)
+            if shown is None:
+                continue
+            write_gif(scenario, paths[style][shown][0][0], out / f"{style}.gif")
+    return results, table
+
+
+def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.ArgumentParser:
+    """The options of the driving experiment.
+
+    :param parser: a (sub)parser to add them to; ``None`` makes a new one.
+    :return: the parser.
+    """
+    p = parser if parser is not None else argparse.ArgumentParser(description=__doc__)
+    p.add_argument("--styles", nargs="+", default=list(STYLES), help="driving styles")
+    p.add_argument("--models", nargs="+", choices=MODELS, default=list(MODELS), help="cost models")
+    p.add_argument("--n-train", type=int, default=16, help="training examples per style")
+    p.add_argument("--n-holdout", type=int, default=16, help="holdout examples per style")
+    p.add_argument("--horizon", type=int, default=130, help="steps per example (0.1 s each)")
+    p.add_argument("--noise", type=float, default=0.03, help="demonstrators' action noise")
+    p.add_argument("--scenario-seed", type=int, default=0, help="seed of the traffic")
+    p.add_argument("--seed", type=int, default=0, help="seed of the starts")
+    p.add_argument("--no-gif", action="store_true", help="skip the GIFs")
+    p.add_argument("--quick", action="store_true", help="smoke-test IOC settings (not for results)")
+    p.add_argument(
+        "--report-only", action="store_true", help="redo the checks and tables from --out's results.json (no fits)"
+    )
+    p.add_argument(
+        "--out",
+        type=Path,
+        default=DEFAULT_OUT,
+        help=f"output folder, relative to the working directory (default {DEFAULT_OUT})",
+    )
+    return p
+
+
+def execute(args: argparse.Namespace) -> dict[str, Any]:
+    """The command: check the options, run the experiment (or only its report) and print the table.
+
+    Shared by :func:`main` and ``sb3-gps-bench ioc-driving`` (:mod:`sb3_gps.bench.cli`), which parse the same
+    options (:func:`build_parser`) and set up logging themselves.
+
+    :param args: parsed options (:func:`build_parser`).
+    :return: the results (``results.json``).
+    :raises SystemExit: on a non-positive size, or ``--report-only`` without an earlier run's ``results.json``.
+    """
+    if min(args.n_train, args.n_holdout, args.horizon) < 1:
+        raise SystemExit("--n-train, --n-holdout and --horizon must be positive")
+    if args.report_only:
+        table = report_only(args.out)
+        results: dict[str, Any] = json.loads((args.out / "results.json").read_text())
+    else:
+        results, table = run(args)
+    sys.stdout.write(table + "\n")  # the command's output, as the bench CLI's tables
+    return results
+
+
+def main(argv: Sequence[str] | None = None) -> dict[str, Any]:
+    """Run from the command line.
+
+    :param argv: arguments (``None``: ``sys.argv``).
+    :return: the results.
+    """
+    args = build_parser().parse_args(argv)
+    logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
+    return execute(args)
+
+
+if __name__ == "__main__":
+    main()
