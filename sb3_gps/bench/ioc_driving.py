@@ -20,10 +20,10 @@ Per style (aggressive, evasive, tailgater):
 4. a style check classifies each learned cost's paths by the nearest holdout statistics.
 
 Outputs in ``--out`` (default ``benchmarks/results/ioc/driving/``, relative to the working directory):
-``table.md`` (Table 4.1 layout plus the
-acceptance checks), ``stats.csv`` (one row per style and path set), ``results.json`` (statistics, checks,
-learned weights, timings, settings), ``fig47_<model>.png`` (top-down maps of each learned cost around the
-other cars), ``<style>.gif`` (one learned GP path per style) and ``demos/<style>_{train,holdout}.npz``.
+``table.md`` (Table 4.1 layout plus the acceptance checks), ``stats.csv`` (one row per style and path set),
+``results.json`` (statistics, checks, learned weights, timings, settings), ``fig47_<model>.png`` (top-down
+maps of each learned cost around the other cars), ``<style>.gif`` (one learned GP path per style) and
+``demos/<style>_{train,holdout}.npz``.
 The table is also printed. The figures and GIFs need matplotlib and imageio (the ``bench`` extra).
 """
 
