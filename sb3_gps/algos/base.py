@@ -6,8 +6,9 @@ alternates trajectory optimization with policy optimization. This class owns wha
 algorithm: building the dynamics from the env, conditions, initial trajectory distributions (MPC + soft
 iLQG, or demonstrations; the automatic temperature; recentring on their mean trajectories), the policy
 terms and scaled cost the trajectory steps use, sampling, the weighted policy fit, the SB3 ``learn`` loop
-with callbacks and logging, and persistence (``save``/``load``). A subclass supplies what happens after the
-initial distributions exist (:meth:`GuidedPolicySearch._initialize_from_distributions`) and one iteration
+with callbacks and logging, and persistence (``save``/``load``). A subclass supplies its start
+(:meth:`GuidedPolicySearch._initialize`; those guided by fixed distributions begin it with
+:meth:`GuidedPolicySearch._start_from_distributions`) and one iteration
 (:meth:`GuidedPolicySearch._train_iteration`).
 
 Counting. ``num_timesteps`` counts env steps of *sample rollouts* (trajectory-distribution and policy
@@ -500,23 +501,22 @@ class GuidedPolicySearch(BaseAlgorithm):
         self.policy.set_input_normalization(obs.mean(axis=0), obs.std(axis=0))
 
     # ------------------------------------------------------------------ the SB3 loop
+    @abstractmethod
     def _initialize(self) -> None:
-        """The first ``learn``'s start: the initial trajectory distributions (calibrated with
-        ``temperature=None``, recentred on their mean trajectories), then the algorithm's own initialization."""
+        """The first ``learn``'s start, before the first iteration. Algorithms guided by fixed trajectory
+        distributions begin it with :meth:`_start_from_distributions`."""
+
+    def _start_from_distributions(self) -> None:
+        """Plan the initial trajectory distributions (calibrated with ``temperature=None``, recentred on
+        their mean trajectories) into :attr:`controllers`, and log their temperature and cost."""
         t0 = time.perf_counter()
         controllers = self._initial_controllers()
         if self.auto_temperature:
             controllers = self._calibrate_temperature(controllers)
         self.controllers = [self._recenter(c) for c in controllers]
         self.logger.record("time/initial_trajectories_s", time.perf_counter() - t0)
-        self._initialize_from_distributions()
         self.logger.record("gps/temperature", self.temperature)
         self.logger.record("gps/initial_trajectory_cost", float(np.mean(self.nominal_trajectory_costs())))
-
-    @abstractmethod
-    def _initialize_from_distributions(self) -> None:
-        """What the algorithm does once :attr:`controllers` hold the initial distributions, before its first
-        iteration (training states and the first fit, or guiding samples and pretraining)."""
 
     @abstractmethod
     def _train_iteration(self) -> IterationTimes:

@@ -140,8 +140,10 @@ class DAgger(GuidedPolicySearch):
         return fit
 
     # ------------------------------------------------------------------ the algorithm
-    def _initialize_from_distributions(self) -> None:
-        """The experts' rollouts (which standardize the policy's inputs) and the first fit."""
+    def _initialize(self) -> None:
+        """The experts (:meth:`_start_from_distributions`), their rollouts (which standardize the policy's
+        inputs) and the first fit."""
+        self._start_from_distributions()
         self.data_obs, self.data_labels, self.data_log_q = [], [], []
         rollouts = [
             self._sample(q, x0, self.n_guiding_samples) for q, x0 in zip(self.controllers, self.conditions, strict=True)

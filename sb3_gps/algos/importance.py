@@ -508,8 +508,10 @@ class ISGPS(GuidedPolicySearch):
             self._add_samples(c, PolicySampler(theta.copy()), X[c], U[c], guiding=False)
 
     # ------------------------------------------------------------------ Algorithm 1
-    def _initialize_from_distributions(self) -> None:
-        """Lines 2-4: guiding samples, pretraining on them, and the first samples of the pretrained policy."""
+    def _initialize(self) -> None:
+        """Lines 1-4: the guiding distributions (:meth:`_start_from_distributions`), guiding samples,
+        pretraining on them, and the first samples of the pretrained policy."""
+        self._start_from_distributions()
         dyn = self._dyn()
         obs_dim = int(np.prod(self.observation_space.shape or (1,)))
         self.sample_sets = [self._empty_set(obs_dim) for _ in self.conditions]

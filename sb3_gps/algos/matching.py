@@ -270,9 +270,10 @@ class DistributionMatchingGPS(GuidedPolicySearch):
         return math.sqrt(sq / count)
 
     # ------------------------------------------------------------------ initialization
-    def _initialize_from_distributions(self) -> None:
-        """State marginals of the initial q_i, the first training states (which also standardize the policy's
-        inputs), the algorithm's own state, and the first policy fit."""
+    def _initialize(self) -> None:
+        """The initial q_i (:meth:`_start_from_distributions`), their state marginals, the first training
+        states (which also standardize the policy's inputs), the algorithm's own state, and the first fit."""
+        self._start_from_distributions()
         dyn = self._dyn()
         cost = self._scaled_cost()
         solver = ILQG(dyn, cost, self.ilqg_settings)

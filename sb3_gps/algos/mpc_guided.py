@@ -380,9 +380,6 @@ class MPCGuidedGPS(GuidedPolicySearch):
         self.logger.record("gps/temperature", self.temperature)
         self._record_episodes("gps/teacher", episodes)
 
-    def _initialize_from_distributions(self) -> None:  # pragma: no cover - _initialize is overridden
-        raise NotImplementedError("MPCGuidedGPS has no fixed trajectory distributions")
-
     def _train_iteration(self) -> IterationTimes:
         """One DAgger iteration: labelled mixed episodes, aggregation, the fit, the dual step and the logs."""
         k = self.iteration + 1  # the initialization was iteration 0

@@ -87,10 +87,8 @@ class PolicySamplingSearch(GuidedPolicySearch):
         return len(self.conditions) * self.horizon
 
     def _initialize(self) -> None:
-        """No trajectory distributions: only the policy's start (:meth:`_initialize_from_distributions`)."""
-        self._initialize_from_distributions()
-
-    def _initialize_from_distributions(self) -> None:
+        """No trajectory distributions: the policy's exploration noise and input standardization, from one
+        deterministic rollout per condition."""
         self.policy.set_action_std(self.initial_action_std * self._half_control_range())
         X, _ = self._policy_rollouts(self.conditions, 1, deterministic=True)
         finite = X[np.all(np.isfinite(X), axis=(-1, -2))]

@@ -72,7 +72,9 @@ class TBDP(GuidedPolicySearch):
             raise RuntimeError("TBDP has no controllers yet: call learn() first (or load a trained model)")
         return self.table
 
-    def _initialize_from_distributions(self) -> None:
+    def _initialize(self) -> None:
+        """The initial trajectory distributions and the lookup table over their controllers."""
+        self._start_from_distributions()
         self.table = NearestControllerTable.from_controllers(self.controllers, self._dyn())
 
     def rollout_lookup(self) -> tuple[Array, Array]:
