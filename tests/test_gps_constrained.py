@@ -12,7 +12,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch as th
-from stable_baselines3.common.callbacks import CheckpointCallback, EvalCallback
+from stable_baselines3.common.callbacks import BaseCallback, CheckpointCallback, EvalCallback
 from stable_baselines3.common.logger import configure
 from stable_baselines3.common.monitor import Monitor
 
@@ -48,10 +48,39 @@ def test_bad_inputs_raise_clear_errors(demos):
         ConstrainedGPS("MlpPolicy", "Hopper-v5", conditions=np.zeros((2, 3)))
 
 
-def test_learning_counts_steps_logs_and_improves_the_policy(demos, tmp_path):
+class _Snapshot(BaseCallback):
+    """Copies of the policy parameters, the controllers' nominal controls and the duals after every iteration."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.at: dict[int, tuple[np.ndarray, list[np.ndarray], list[np.ndarray]]] = {}
+
+    def _on_step(self) -> bool:
+        return True
+
+    def _on_rollout_end(self) -> None:
+        m = self.model
+        self.at[m.iteration] = (
+            m.policy.get_numpy().copy(),
+            [q.U_ref.copy() for q in m.controllers],
+            [np.array(d, copy=True) for d in m.duals],
+        )
+
+
+@pytest.fixture(scope="module")
+def four_iterations(demos, tmp_path_factory):
+    """One logged 4-iteration run (seed 3) and its per-iteration snapshots, shared by the learning test and the
+    resume test: the resumed and the second same-seed runs are compared against this uninterrupted one."""
+    log_dir = tmp_path_factory.mktemp("cgps_log")
     model = _model(demos)
-    model.set_logger(configure(str(tmp_path), ["csv", "tensorboard"]))
-    model.learn(_steps(model, 4), tb_log_name="cgps")
+    model.set_logger(configure(str(log_dir), ["csv", "tensorboard"]))
+    snap = _Snapshot()
+    model.learn(_steps(model, 4), tb_log_name="cgps", callback=snap)
+    return model, snap, log_dir
+
+
+def test_learning_counts_steps_logs_and_improves_the_policy(four_iterations):
+    model, _, tmp_path = four_iterations
     assert model.iteration == 4
     assert model.num_timesteps == _steps(model, 4)
     # FD perturbations and line searches are simulated too, and counted separately.
@@ -86,11 +115,16 @@ def test_learning_counts_steps_logs_and_improves_the_policy(demos, tmp_path):
         assert np.all(np.isfinite(q.K))
 
 
-def test_same_seed_same_results_and_resume_continues_the_same_curve(demos, tmp_path):
-    a = _model(demos)
-    a.learn(_steps(a, 4))
+def test_same_seed_same_results_and_resume_continues_the_same_curve(demos, four_iterations, tmp_path):
+    a, snap, _ = four_iterations  # uninterrupted 4-iteration run, seed 3 (logging must not change it)
     b = _model(demos)
     b.learn(_steps(b, 2))
+    # A second run with the same seed is identical (here: to the first one after 2 iterations).
+    policy2, U_ref2, duals2 = snap.at[2]
+    np.testing.assert_array_equal(b.policy.get_numpy(), policy2)
+    for i in range(len(demos)):
+        np.testing.assert_array_equal(b.controllers[i].U_ref, U_ref2[i])
+        np.testing.assert_array_equal(b.duals[i], duals2[i])
     b.save(tmp_path / "half")
     c = ConstrainedGPS.load(tmp_path / "half", env=gym.make("Hopper-v5"))
     assert c.iteration == 2 and c.num_timesteps == b.num_timesteps
@@ -106,10 +140,6 @@ def test_same_seed_same_results_and_resume_continues_the_same_curve(demos, tmp_p
     for i in range(len(demos)):
         np.testing.assert_array_equal(c.controllers[i].U_ref, a.controllers[i].U_ref)
         np.testing.assert_array_equal(c.duals[i], a.duals[i])
-    # A second run with the same seed is identical too.
-    d = _model(demos)
-    d.learn(_steps(d, 4))
-    np.testing.assert_array_equal(d.policy.get_numpy(), a.policy.get_numpy())
 
 
 def test_load_for_prediction_and_sb3_callbacks(demos, tmp_path):
