@@ -3,12 +3,15 @@
 from __future__ import annotations
 
 import csv
+import hashlib
 import importlib.util
 import math
 import sys
 from pathlib import Path
 from types import ModuleType
+from typing import Any
 
+import numpy as np
 import pytest
 
 from sb3_gps.ioc import IOCOptimizationError
@@ -16,20 +19,64 @@ from sb3_gps.ioc import IOCOptimizationError
 SCRIPT = Path(__file__).resolve().parents[1] / "benchmarks" / "ioc_experiments.py"
 
 
-def load_script() -> ModuleType:
-    """Import the script as a module (benchmarks/ is not a package)."""
+def load_script(fitted: dict[tuple[Any, ...], Any] | None = None) -> ModuleType:
+    """Import the script as a module (benchmarks/ is not a package).
+
+    :param fitted: if given, a cache of learned costs that the script's fits go through (see :func:`fitted`).
+    """
     spec = importlib.util.spec_from_file_location("ioc_experiments", SCRIPT)
     assert spec is not None and spec.loader is not None
     module = importlib.util.module_from_spec(spec)
     # Registered before executing: dataclasses resolve their module through sys.modules.
     sys.modules[spec.name] = module
     spec.loader.exec_module(module)
+    if fitted is not None:
+        real = module.make_learner
+
+        def make_learner(method: str, env: Any, features: str, quick: bool, gp_noise: float | None = None) -> Any:
+            fit = real(method, env, features, quick, gp_noise)
+            # Everything the fit depends on: the method, the dynamics and features it is built on, the
+            # baselines' discretization (quick) and the GP's input noise (unused by the other methods).
+            problem = (method, repr(env.dynamics()), repr(env.ioc_features(features)), quick)
+            problem += (gp_noise if method == "gp" else None,)
+
+            def cached_fit(demos: list[tuple[np.ndarray, np.ndarray]]) -> Any:
+                key = (*problem, _digest(demos))
+                if key not in fitted:
+                    fitted[key] = fit(demos)
+                return fitted[key]
+
+            return cached_fit
+
+        module.make_learner = make_learner
     return module
 
 
+def _digest(demos: list[tuple[np.ndarray, np.ndarray]]) -> str:
+    """SHA-256 of the demonstrations' shapes and values."""
+    h = hashlib.sha256()
+    for pair in demos:
+        for a in pair:
+            a = np.ascontiguousarray(a, dtype=np.float64)
+            h.update(repr(a.shape).encode())
+            h.update(a.tobytes())
+    return h.hexdigest()
+
+
+@pytest.fixture(scope="module")
+def fitted() -> dict[tuple[Any, ...], Any]:
+    """Costs learned in this module, by the fit's inputs. A fit is deterministic in them, and the tests repeat
+    some with identical inputs (fig44's two settings in both slow tests; fig45's grid fit is fig46's 2-link
+    fit, both on the same 2-link examples): each is fitted once, by the first test that needs it, and a test
+    run alone fits everything it uses. A failed fit is not cached."""
+    return {}
+
+
 @pytest.mark.slow
-def test_every_subcommand_writes_csv_plots_and_table(tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
-    script = load_script()
+def test_every_subcommand_writes_csv_plots_and_table(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], fitted: dict[tuple[Any, ...], Any]
+) -> None:
+    script = load_script(fitted)
     tiny = ["--quick", "--repeats", "1", "--eval-states", "4", "--methods", "linear"]
     commands = {
         "fig44": ["fig44", "--counts", "4", *tiny],
@@ -52,8 +99,10 @@ def test_every_subcommand_writes_csv_plots_and_table(tmp_path: Path, capsys: pyt
 
 
 @pytest.mark.slow
-def test_parallel_settings_merge_by_resume_without_refitting(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
-    script = load_script()
+def test_parallel_settings_merge_by_resume_without_refitting(
+    tmp_path: Path, monkeypatch: pytest.MonkeyPatch, fitted: dict[tuple[Any, ...], Any]
+) -> None:
+    script = load_script(fitted)
     tiny = ["fig44", "--quick", "--counts", "4", "--repeats", "1", "--eval-states", "4", "--methods", "linear"]
     parts = {}
     for setting in ("global", "local"):
