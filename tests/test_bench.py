@@ -288,14 +288,19 @@ def test_jobs_run_in_parallel_processes(tmp_path):
 
 @pytest.mark.slow
 def test_cut_down_smoke_suite_with_gps_and_report(tmp_path):
-    """smoke, cut down: ConstrainedGPS (1 condition, horizon 30, 1 iteration) and PPO (1 rollout), then report."""
+    """smoke, cut down: ConstrainedGPS (1 condition, horizon 30, 1 iteration) and PPO (1 rollout), then report.
+
+    The wall-clock limit is the whole smoke suite's documented bound (its description: <= 10 minutes on 2 cores
+    for every GPS algorithm and PPO, 3 iterations at horizon 100), not a tighter one: a run that reaches it fails
+    the ``stopped_by == "max_iterations"`` check below. A 2-minute limit was reached once on a machine shared
+    with other jobs, although the cut-down run needs about 40 s alone."""
     smoke = SUITES["smoke"]
     suite = register_suite(
         replace(
             smoke,
             name="test-smoke",
             algos=("cgps", "ppo"),
-            budget=Budget(wall_minutes=2.0, max_iterations=1),
+            budget=Budget(wall_minutes=10.0, max_iterations=1),
             evaluation=FAST_EVAL,
             gps=replace(smoke.gps, horizon=30, policy_fit_iterations=20),
         )

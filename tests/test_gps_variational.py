@@ -13,6 +13,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 from scipy.optimize import minimize
+from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.logger import configure
 
 from sb3_gps import VariationalGPS
@@ -83,12 +84,42 @@ def test_fixed_policy_action_std_is_a_fraction_of_half_the_control_range(demos):
     assert not np.allclose(default.policy.action_std(), model.policy.action_std())
 
 
-def test_learning_logs_keeps_the_covariance_and_pulls_the_policy_onto_q(demos, tmp_path):
+class _Snapshot(BaseCallback):
+    """Copies of the policy parameters and std and of the controllers' nominal controls and covariances after
+    every iteration."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.at: dict[int, tuple[np.ndarray, np.ndarray, list[np.ndarray], list[np.ndarray]]] = {}
+
+    def _on_step(self) -> bool:
+        return True
+
+    def _on_rollout_end(self) -> None:
+        m = self.model
+        self.at[m.iteration] = (
+            m.policy.get_numpy().copy(),
+            m.policy.action_std().copy(),
+            [q.U_ref.copy() for q in m.controllers],
+            [q.cov.copy() for q in m.controllers],
+        )
+
+
+@pytest.fixture(scope="module")
+def four_iterations(demos, tmp_path_factory):
+    """One logged, uninterrupted 4-iteration run (seed 3) and its per-iteration snapshots, shared by the
+    learning test and the resume test (which compares a resumed run with this one after 3 iterations)."""
+    log_dir = tmp_path_factory.mktemp("vgps_log")
     model = _model(demos)
-    model.set_logger(configure(str(tmp_path), ["csv"]))
-    model.learn(_steps(model, 1))
-    std = model.policy.action_std().copy()
-    model.learn(_steps(model, 3), reset_num_timesteps=False)
+    model.set_logger(configure(str(log_dir), ["csv"]))
+    snap = _Snapshot()
+    model.learn(_steps(model, 4), callback=snap)
+    return model, snap, log_dir
+
+
+def test_learning_logs_keeps_the_covariance_and_pulls_the_policy_onto_q(four_iterations):
+    model, snap, tmp_path = four_iterations
+    std = snap.at[1][1]  # after the first iteration
     assert model.iteration == 4 and model.num_timesteps == _steps(model, 4)
     # Fixed covariance, as the thesis: set once by the initial fit.
     np.testing.assert_array_equal(model.policy.action_std(), std)
@@ -115,16 +146,15 @@ def test_learning_logs_keeps_the_covariance_and_pulls_the_policy_onto_q(demos, t
         assert np.all(np.linalg.eigvalsh(q.cov) > 0)
 
 
-def test_same_seed_same_results_and_resume_continues_the_same_curve(demos, tmp_path):
-    a = _model(demos)
-    a.learn(_steps(a, 3))
+def test_same_seed_same_results_and_resume_continues_the_same_curve(demos, four_iterations, tmp_path):
+    policy3, _, U_ref3, cov3 = four_iterations[1].at[3]  # the uninterrupted run after 3 iterations
     b = _model(demos)
     b.learn(_steps(b, 1))
     b.save(tmp_path / "part")
     c = VariationalGPS.load(tmp_path / "part", env=gym.make("Hopper-v5"))
     assert c.iteration == 1 and c.policy_covariance_fixed
     c.learn(_steps(c, 2), reset_num_timesteps=False)
-    np.testing.assert_array_equal(c.policy.get_numpy(), a.policy.get_numpy())
+    np.testing.assert_array_equal(c.policy.get_numpy(), policy3)
     for i in range(len(demos)):
-        np.testing.assert_array_equal(c.controllers[i].U_ref, a.controllers[i].U_ref)
-        np.testing.assert_array_equal(c.controllers[i].cov, a.controllers[i].cov)
+        np.testing.assert_array_equal(c.controllers[i].U_ref, U_ref3[i])
+        np.testing.assert_array_equal(c.controllers[i].cov, cov3[i])

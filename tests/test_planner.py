@@ -17,7 +17,10 @@ def test_hopper_plan_hops_forward_and_stays_healthy():
     dyn = MujocoDynamics.from_env("Hopper-v5", n_threads=2)
     cost = LocomotionCost.for_env("Hopper-v5")
     x0 = dyn.nominal_initial_state()
-    T = 120
+    # One MPC window (80 steps, 0.64 s): MPC replans an 80-step window at every step whatever T is, so the
+    # test's time grows linearly with T. At T = 80 the replayed plan averages 0.94 m/s and 1.09 m/s over its
+    # last 40 steps, healthy throughout (measured); T = 120 took 1.5 times as long for the same checks.
+    T = 80
     plan = TrajectoryPlanner(dyn, cost, refine_iterations=5).plan(x0, T)
     replay = replay_in_env(gym.make("Hopper-v5"), x0, plan.U)
     # The planned states are exactly what the real env does with these actions.
