@@ -111,7 +111,7 @@ def test_vs_ppo_suites_use_zoo_hyperparameters():
     assert SUITES["vs-ppo-sim"].budget.sim_steps is not None and SUITES["vs-ppo-sim"].budget.wall_minutes is None
     for s in ("vs-ppo", "vs-ppo-sim"):
         assert set(SUITES[s].envs) == {"Swimmer-v5", "Hopper-v5", "Walker2d-v5"}
-        assert {"cgps", "vgps", "isgps", "ppo", "sac", "a2c"} <= set(SUITES[s].algos)
+        assert {"cgps", "vgps", "isgps", "mpcgps", "ppo", "sac", "a2c", "pg"} <= set(SUITES[s].algos)
     run = plan_runs(SUITES["vs-ppo"], Path("/tmp/unused"), envs=["Hopper-v5"], algos=["ppo"])[0]
     model = ALGORITHMS["ppo"].build(run, None)
     h = PPO_ZOO["Hopper-v5"]

@@ -10,6 +10,7 @@ from sb3_gps.envs.driving import (
     CarGaussians,
     CarSpec,
     DrivingDynamics,
+    HeadingSquared,
     LaneChange,
     LaneDeviation,
     OffRoad,
@@ -40,6 +41,7 @@ def _trajectory(sc: Scenario, T: int = 25, seed: int = 0) -> tuple[np.ndarray, n
     rng = np.random.default_rng(seed)
     U = np.clip(0.4 * rng.standard_normal((T, 2)), -0.9, 0.9)
     X = DrivingDynamics().rollout(np.array([5.0, 3.0, 0.02, 29.0, 0.0, 0.0]), U)
+    X[:, 2] = rng.uniform(-0.2, 0.2, T + 1)  # headings of a lane change, for the heading feature
     cars = sc.car_positions(X[:, 5])
     X[:, 0] = cars[:, 0, 0] + rng.uniform(-15.0, 15.0, T + 1)
     X[:, 1] = rng.uniform(-2.0, 10.0, T + 1)
@@ -63,6 +65,7 @@ def _fd_state(value_fn, X: np.ndarray) -> np.ndarray:  # type: ignore[no-untyped
         LaneDeviation(4.0),
         OffRoad(0.0, 8.0, 4.0),
         CarGaussians(_scenario()),
+        HeadingSquared(),
     ],
     ids=lambda f: type(f).__name__,
 )
@@ -96,7 +99,7 @@ def test_feature_set_and_profiles() -> None:
     feats = driving_state_features(sc) + driving_action_features()
     X, U = _trajectory(sc)
     out = evaluate_features(feats, X, U)
-    assert out.size == 12
+    assert out.size == 13
     # Action magnitudes: gas^2 and steer^2, zero in the final row.
     np.testing.assert_allclose(out.f[:-1, -2:], U**2)
     assert np.all(out.f[-1, -2:] == 0.0)

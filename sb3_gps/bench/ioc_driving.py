@@ -78,6 +78,8 @@ MODEL_LABELS = {"gp": "learned (GP)", "linear": "learned (linear)", "holdout": "
 GP_INDUCING = 50
 GP_MAX_ITER = 40
 GP_MAX_RESTARTS = 1
+GP_GTOL = 1e-5
+GP_FTOL = 1e-8
 GP_REG_INIT_WARM = 1e-3
 # s2 = 0.3: on the aggressive demos (8 holdout starts) 0.1 let the GP lower the cost of speeding and of
 # passing close to cars (10.6 s behind, 15.0 s in front over 16 paths against 3.6 s and 4.7 s), and 1.0
@@ -162,8 +164,8 @@ def make_learner(
         # Looser tolerances than LocalIOC's defaults and few inducing points: one GP objective evaluation
         # over 16 x 130 steps costs O(n) in them, and the Table 4.1 statistics do not resolve the last digits.
         else dict(
-            gtol=1e-5,
-            ftol=1e-8,
+            gtol=GP_GTOL,
+            ftol=GP_FTOL,
             max_iter=GP_MAX_ITER,
             max_restarts=GP_MAX_RESTARTS,
             max_inducing=GP_INDUCING,

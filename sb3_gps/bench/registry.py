@@ -378,9 +378,10 @@ register_suite(
 register_suite(
     Suite(
         name="vs-ppo",
-        description="GPS vs SB3 PPO, SAC, A2C (rl-zoo3) on stock envs, equal wall-clock budget (45 min a run)",
+        description="GPS vs SB3 PPO, SAC, A2C (rl-zoo3) and our policy gradient on stock envs, equal wall-clock "
+        "budget (45 min a run)",
         envs=STOCK_ENVS,
-        algos=(*GPS_ALGOS, "mpcgps", "ppo", "sac", "a2c"),
+        algos=(*GPS_ALGOS, "mpcgps", "ppo", "sac", "a2c", "pg"),
         seeds=1,
         budget=Budget(wall_minutes=45.0),
     )
@@ -394,7 +395,7 @@ register_suite(
         name="vs-ppo-sim",
         description=f"as vs-ppo at an equal simulated-step budget ({VS_PPO_SIM_STEPS:.0e} simulated steps a run)",
         envs=STOCK_ENVS,
-        algos=(*GPS_ALGOS, "ppo", "sac", "a2c"),
+        algos=(*GPS_ALGOS, "mpcgps", "ppo", "sac", "a2c", "pg"),
         seeds=1,
         budget=Budget(wall_minutes=None, sim_steps=VS_PPO_SIM_STEPS),
     )

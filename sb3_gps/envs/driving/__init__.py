@@ -17,6 +17,7 @@ from sb3_gps.envs.driving.env import DrivingEnv
 from sb3_gps.envs.driving.evaluation import PathStats, classify_style, path_stats, within_tolerance
 from sb3_gps.envs.driving.features import (
     CarGaussians,
+    HeadingSquared,
     LaneDeviation,
     OffRoad,
     SpeedFeatures,
@@ -46,6 +47,7 @@ __all__ = [
     "DrivingEnv",
     "LaneChange",
     "LaneDeviation",
+    "HeadingSquared",
     "OffRoad",
     "PathStats",
     "Scenario",

@@ -35,9 +35,9 @@ from sb3_gps.envs.driving.styles import sample_initial_states
 from sb3_gps.envs.reset import initial_state
 from sb3_gps.ioc import Feature, LinearFeatureCost
 
-DEFAULT_COST_WEIGHTS = np.array([0.0, 1.0, 0.5, 10.0, 5.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.1, 0.1])
+DEFAULT_COST_WEIGHTS = np.array([0.0, 1.0, 0.5, 10.0, 5.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.1, 0.1])
 """Weights of :meth:`DrivingEnv.default_cost` on ``[speed, speed^2, lane, off road, car, behind, front,
-far behind, far front, side, gas^2, steer^2]`` (speed normalized around 33 m/s by 10 m/s)."""
+far behind, far front, side, heading^2, gas^2, steer^2]`` (speed normalized around 33 m/s by 10 m/s)."""
 
 
 class DrivingEnv(gym.Env[Array, Array]):
@@ -92,7 +92,7 @@ class DrivingEnv(gym.Env[Array, Array]):
         return self._dynamics
 
     def ioc_features(self) -> list[Feature]:
-        """The §4.6.4 state features (speed, lane deviation, off road, car zones).
+        """The §4.6.4 state features (speed, lane deviation, off road, car zones, squared heading).
 
         :return: the feature blocks (the GP's inputs; add :func:`driving_action_features` for the actions).
         """

@@ -5,6 +5,7 @@
 * :class:`LaneDeviation`: deviation from the nearest lane centre, ``(1 - cos(2 pi py / W)) / 2``: zero on
   every lane centre, one on the lane lines, smooth everywhere.
 * :class:`OffRoad`: ``((py - y_max)_+ / W)^2 + ((y_min - py)_+ / W)^2``, zero between the outer lane centres.
+* :class:`HeadingSquared`: ``theta^2``, the heading relative to the road (how sharply a lane change is taken).
 * :class:`CarGaussians`: Gaussians in front of, behind and beside every other car, moving with it (its
   position is a function of the state's time coordinate, see :class:`~sb3_gps.envs.driving.scenario.Scenario`),
   each zone summed over the cars.
@@ -24,7 +25,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from sb3_gps.costs.base import Array, check_trajectory
-from sb3_gps.envs.driving.dynamics import PX, PY, TIME, V
+from sb3_gps.envs.driving.dynamics import PX, PY, THETA, TIME, V
 from sb3_gps.envs.driving.scenario import CAR_LENGTH, Scenario
 from sb3_gps.ioc import ActionSquared, BaseFeature, Feature, FeatureDerivatives
 
@@ -300,6 +301,38 @@ class OffRoad(_StateFeature):
         return f"OffRoad(y_min={self.y_min:g}, y_max={self.y_max:g})"
 
 
+class HeadingSquared(_StateFeature):
+    """``theta^2`` [rad^2]: the heading relative to the road's direction.
+
+    Without it a linear cost can price a lane change only through the lane deviation and ``steer^2``, which
+    makes a quick swerve and a gentle one cost alike; with it the learner can tell how sharply the
+    demonstrator changes lanes, which decides whether cutting in front of a car is worth it.
+    """
+
+    @property
+    def size(self) -> int:
+        """1."""
+        return 1
+
+    @property
+    def labels(self) -> tuple[str, ...]:
+        """The squared heading."""
+        return ("heading^2",)
+
+    def _per_state(self, X: Array, derivatives: bool) -> tuple[Array, Array | None, Array | None]:
+        f = (X[..., THETA] ** 2)[..., None]
+        if not derivatives:
+            return f, None, None
+        g = np.zeros(f.shape + (6,))
+        H = np.zeros(f.shape + (6, 6))
+        g[..., 0, THETA] = 2.0 * X[..., THETA]
+        H[..., 0, THETA, THETA] = 2.0
+        return f, g, H
+
+    def __repr__(self) -> str:
+        return "HeadingSquared()"
+
+
 L = CAR_LENGTH
 DEFAULT_ZONES: tuple[Zone, ...] = (
     Zone("car", 0.0, 0.0, 3.0, 1.2),
@@ -369,12 +402,13 @@ class CarGaussians(_StateFeature):
 
 
 def driving_state_features(scenario: Scenario, v_ref: float = 30.0, v_scale: float = 10.0) -> list[Feature]:
-    """The state features of §4.6.4 (the GP's inputs): speed, lane deviation, off road, car zones.
+    """The state features of §4.6.4 (the GP's inputs): speed, lane deviation, off road, car zones, and the
+    squared heading.
 
     :param scenario: the traffic and road.
     :param v_ref: reference speed of :class:`SpeedFeatures` [m/s].
     :param v_scale: its scale [m/s].
-    :return: the feature blocks (``2 + 1 + 1 + 6 = 10`` scalar features with the default zones).
+    :return: the feature blocks (``2 + 1 + 1 + 6 + 1 = 11`` scalar features with the default zones).
     """
     centers = scenario.lane_centers
     return [
@@ -382,6 +416,7 @@ def driving_state_features(scenario: Scenario, v_ref: float = 30.0, v_scale: flo
         LaneDeviation(scenario.lane_width),
         OffRoad(float(centers[0]), float(centers[-1]), scenario.lane_width),
         CarGaussians(scenario),
+        HeadingSquared(),
     ]
 
 

@@ -5,8 +5,9 @@ features (:mod:`sb3_gps.envs.driving.features`):
 
 * the speed term is a pseudo-Huber function ``sigma^2 (sqrt(1 + ((v - v*) / sigma)^2) - 1)`` (linear tails,
   its own curvature), not a quadratic;
-* lane keeping is a pseudo-Huber of the distance to the nearest lane centre, plus a heading penalty the
-  learner has no feature for;
+* lane keeping is a pseudo-Huber of the distance to the nearest lane centre (the learner has a cosine of
+  it), plus a heading penalty ``theta^2`` (the one term the learner's
+  :class:`~sb3_gps.envs.driving.features.HeadingSquared` matches exactly);
 * leaving the road costs a cubic, not a quadratic;
 * the gas pedal also costs a quartic (the learner only has squared actions);
 * the car-proximity terms are Cauchy (``1 / (1 + q)``) or flat-topped quartic (``1 / (1 + q^2)``) bumps of
