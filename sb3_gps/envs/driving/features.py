@@ -304,9 +304,10 @@ class OffRoad(_StateFeature):
 class HeadingSquared(_StateFeature):
     """``theta^2`` [rad^2]: the heading relative to the road's direction.
 
-    Without it a linear cost can price a lane change only through the lane deviation and ``steer^2``, which
-    makes a quick swerve and a gentle one cost alike; with it the learner can tell how sharply the
-    demonstrator changes lanes, which decides whether cutting in front of a car is worth it.
+    Without it a linear cost can price how sharply a lane change is taken only through the lane deviation and
+    ``steer^2``. (On the driving experiment's demos the learned weights of this feature came out small or
+    negative, not the hidden costs' ``+4 theta^2``: heading, lateral velocity and lane deviation are nearly
+    collinear along a lane change; README, highway driving.)
     """
 
     @property
