@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import logging
 import time
 from collections.abc import Sequence
@@ -11,7 +12,7 @@ import numpy as np
 import torch as th
 from stable_baselines3.common.callbacks import BaseCallback
 
-from sb3_gps.evaluation import evaluate_policy_episodes
+from sb3_gps.evaluation import deterministic_predictor, evaluate_policy_episodes
 
 logger = logging.getLogger(__name__)
 
@@ -94,6 +95,7 @@ class KeepBestPolicy(BaseCallback):
         #: ``(position, mean held-out return)`` of every evaluation.
         self.evaluations: list[tuple[int, float]] = []
         self._best_state: dict[str, th.Tensor] | None = None
+        self._best_obs_rms: object | None = None
 
     def _on_step(self) -> bool:
         return True
@@ -115,8 +117,9 @@ class KeepBestPolicy(BaseCallback):
 
     def _evaluate(self) -> None:
         model = self.model
+        # Through the model's VecNormalize statistics, if any: the policy is judged on what it was trained on.
         episodes = evaluate_policy_episodes(
-            lambda o: model.predict(o, deterministic=True)[0], self.env_id, self.seeds, max_steps=self.max_steps
+            deterministic_predictor(model), self.env_id, self.seeds, max_steps=self.max_steps
         )
         score = float(np.mean([ep.total_reward for ep in episodes]))
         iteration = self._position()
@@ -125,6 +128,9 @@ class KeepBestPolicy(BaseCallback):
         if score > self.best_return:
             self.best_return, self.best_iteration = score, iteration
             self._best_state = {k: v.detach().clone() for k, v in model.policy.state_dict().items()}
+            venv = model.get_env()
+            # The normalization the best policy was judged with goes back with it (SB3's VecNormalize).
+            self._best_obs_rms = copy.deepcopy(getattr(venv, "obs_rms", None))
             if self.best_model_save_path is not None:
                 self.best_model_save_path.parent.mkdir(parents=True, exist_ok=True)
                 model.save(self.best_model_save_path)
@@ -140,6 +146,9 @@ class KeepBestPolicy(BaseCallback):
             self._evaluate()  # the final policy competes too
         if self.restore_at_end and self._best_state is not None:
             self.model.policy.load_state_dict(self._best_state)
+            venv = self.model.get_env()
+            if self._best_obs_rms is not None and venv is not None and hasattr(venv, "obs_rms"):
+                venv.obs_rms = copy.deepcopy(self._best_obs_rms)  # type: ignore[attr-defined]
             if self.verbose:
                 logger.info(
                     "KeepBestPolicy: restored iteration %d's policy (held-out return %.1f)",

@@ -149,6 +149,29 @@ class PolicyEpisode:
     length: int
 
 
+def deterministic_predictor(model: Any) -> Any:
+    """The deterministic policy of an SB3 or GPS model as ``predict(obs) -> action`` on raw env observations.
+
+    A model trained in a ``VecNormalize`` sees its observations normalized with the running statistics,
+    read at every call (so an evaluation during training uses the current ones); without that an SB3 model
+    trained under ``normalize: true`` would be judged on inputs it never saw.
+
+    :param model: an SB3 ``BaseAlgorithm`` (GPS classes included).
+    :return: the predictor.
+    """
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    venv = model.get_env()
+    norm = venv if isinstance(venv, VecNormalize) else None
+
+    def predict(obs: Array) -> Array:
+        o = norm.normalize_obs(obs) if norm is not None else obs
+        action, _ = model.predict(o, deterministic=True)
+        return np.asarray(action)
+
+    return predict
+
+
 def evaluate_policy_episodes(
     predict: Any, env_id: str, seeds: list[int], horizon: int = 500, max_steps: int = 1000
 ) -> list[PolicyEpisode]:

@@ -189,3 +189,28 @@ def test_keep_best_policy_restores_the_best_evaluated_policy() -> None:
         lambda o: model.predict(o, deterministic=True)[0], PENDULUM, [2000, 2001], max_steps=40
     )
     assert np.mean([ep.total_reward for ep in again]) == keep.best_return
+
+
+def test_keep_best_policy_judges_and_restores_sb3_models_through_their_vecnormalize() -> None:
+    """An SB3 model trained under VecNormalize (rl-zoo3's ``normalize: true``) is judged on normalized
+    observations, and its best policy comes back with the normalization it was judged with."""
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.env_util import make_vec_env
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    from sb3_gps.callbacks import KeepBestPolicy
+    from sb3_gps.evaluation import deterministic_predictor
+
+    seeds = [2000, 2001]
+    venv = VecNormalize(make_vec_env("Swimmer-v5", n_envs=1, seed=0))
+    model = PPO("MlpPolicy", venv, n_steps=64, batch_size=32, n_epochs=1, seed=0)
+    keep = KeepBestPolicy("Swimmer-v5", seeds=seeds, max_steps=40, min_interval_s=None)
+    model.learn(256, callback=keep)
+    assert len(keep.evaluations) >= 3
+    again = evaluate_policy_episodes(deterministic_predictor(model), "Swimmer-v5", seeds, max_steps=40)
+    assert np.mean([ep.total_reward for ep in again]) == keep.best_return
+    # Raw observations are not what the policy was judged on (the bug this guards against).
+    raw = evaluate_policy_episodes(
+        lambda o: model.predict(o, deterministic=True)[0], "Swimmer-v5", seeds, max_steps=40
+    )
+    assert np.mean([ep.total_reward for ep in raw]) != keep.best_return

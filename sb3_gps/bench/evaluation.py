@@ -35,11 +35,11 @@ from typing import Any
 import gymnasium as gym
 import numpy as np
 from stable_baselines3.common.base_class import BaseAlgorithm
-from stable_baselines3.common.vec_env import VecNormalize
 
 from sb3_gps.bench.config import EvalSettings
 from sb3_gps.costs.locomotion import LocomotionCost
 from sb3_gps.dynamics.base import Array
+from sb3_gps.evaluation import deterministic_predictor
 
 logger = logging.getLogger(__name__)
 
@@ -217,21 +217,12 @@ def evaluate_training_start(predict: Predictor, env_id: str, settings: EvalSetti
 
 
 def model_predictor(model: BaseAlgorithm) -> Predictor:
-    """The deterministic policy of an SB3 or GPS model as a :data:`Predictor`.
-
-    A model trained in a ``VecNormalize`` gets its observations normalized with the running statistics
-    (read at every call, so a periodic evaluation uses the current ones).
+    """The deterministic policy of an SB3 or GPS model as a :data:`Predictor`
+    (:func:`sb3_gps.evaluation.deterministic_predictor`: ``VecNormalize`` statistics applied).
 
     :param model: the model.
     """
-    venv = model.get_env()
-    norm = venv if isinstance(venv, VecNormalize) else None
-
-    def predict(obs: Array) -> Array:
-        o = norm.normalize_obs(obs) if norm is not None else obs
-        action, _ = model.predict(o, deterministic=True)
-        return np.asarray(action)
-
+    predict: Predictor = deterministic_predictor(model)
     return predict
 
 
