@@ -11,7 +11,7 @@ import pytest
 
 from sb3_gps.costs import Cost
 from sb3_gps.dynamics.analytic import LinearDynamics, PendulumDynamics
-from sb3_gps.ioc.features import ActionSquared, LinearState, QuadraticSetpoint, RBFGrid
+from sb3_gps.ioc.features import ActionSquared, BaseFeature, FeatureDerivatives, LinearState, QuadraticSetpoint, RBFGrid
 from sb3_gps.ioc.gp import GPCost, GPLikelihood
 from sb3_gps.ioc.likelihood import log_likelihood
 from sb3_gps.ioc.linear import LinearFeatureCost
@@ -19,9 +19,12 @@ from sb3_gps.ioc.local_ioc import DummyRegularizer, LocalIOC
 from sb3_gps.trajopt import ILQG
 
 EPS = 1e-5
+# Input noise of the random problems: squared feature units, or units of each input's variance (a larger
+# value there, since the variances are of order 0.1 and a near-singular K would leave the objective undefined).
+NOISE, NOISE_RELATIVE = 0.05, 1.0
 
 
-def random_gp_problem(seed: int = 0):
+def random_gp_problem(seed: int = 0, output_scale: float = 1.0, relative_noise: bool = False):
     rng = np.random.default_rng(seed)
     dyn = PendulumDynamics(max_torque=None)
     demos = []
@@ -30,7 +33,16 @@ def random_gp_problem(seed: int = 0):
         demos.append((dyn.rollout(0.5 * rng.normal(size=2), U), U))
     gp_feats = [LinearState([0, 1]), ActionSquared()]
     lin_feats = [ActionSquared(), QuadraticSetpoint([1]), DummyRegularizer()]
-    lik = GPLikelihood(dyn, gp_feats, lin_feats, demos, max_inducing=10, noise=0.05)
+    lik = GPLikelihood(
+        dyn,
+        gp_feats,
+        lin_feats,
+        demos,
+        max_inducing=10,
+        noise=NOISE_RELATIVE if relative_noise else NOISE,
+        output_scale=output_scale,
+        relative_noise=relative_noise,
+    )
     z = lik.initial_point([1.0, 0.5, 2.0])
     n = lik.inducing.shape[0]
     z[:n] = 0.3 * rng.normal(size=n)
@@ -66,35 +78,47 @@ def test_gp_cost_derivatives_match_finite_differences() -> None:
     np.testing.assert_allclose(batched[1], cost.value(X + 0.1, U), rtol=1e-13)
 
 
-def dense_gp_prior(F: np.ndarray, y: np.ndarray, lam: np.ndarray, beta: float, noise: float) -> float:
+def dense_gp_prior(
+    F: np.ndarray, y: np.ndarray, lam: np.ndarray, beta: float, noise: float | np.ndarray, output_scale: float = 1.0
+) -> float:
+    s2 = np.broadcast_to(np.asarray(noise, dtype=float), (F.shape[1],))
     n = F.shape[0]
     K = np.empty((n, n))
     for i in range(n):
         for j in range(n):
             K[i, j] = beta * math.exp(
-                -0.5 * sum(lam[k] * ((F[i, k] - F[j, k]) ** 2 + (noise if i != j else 0.0)) for k in range(F.shape[1]))
+                -0.5 * sum(lam[k] * ((F[i, k] - F[j, k]) ** 2 + (s2[k] if i != j else 0.0)) for k in range(F.shape[1]))
             )
     K_inv = np.linalg.inv(K)
     return float(
-        -0.5 * y @ K_inv @ y - 0.5 * np.linalg.slogdet(K)[1] - 0.5 * np.trace(K_inv @ K_inv) - np.sum(np.log(lam + 1.0))
+        -0.5 * y @ K_inv @ y / output_scale**2
+        - 0.5 * np.linalg.slogdet(K)[1]
+        - 0.5 * np.trace(K_inv @ K_inv)
+        - np.sum(np.log(lam + 1.0))
     )
 
 
-def test_objective_is_ioc_likelihood_plus_gp_prior() -> None:
-    dyn, demos, gp_feats, lin_feats, lik, z = random_gp_problem(1)
+@pytest.mark.parametrize(("output_scale", "relative_noise"), [(1.0, False), (7.0, False), (1.0, True)])
+def test_objective_is_ioc_likelihood_plus_gp_prior(output_scale: float, relative_noise: bool) -> None:
+    dyn, demos, gp_feats, lin_feats, lik, z = random_gp_problem(1, output_scale, relative_noise)
     ioc, prior = lik.parts(z)
     # The IOC part is the generic eq. 4.4 likelihood of the GP cost (regularizer included as a feature).
     assert ioc == pytest.approx(log_likelihood(dyn, lik.cost(z, linear_features=lin_feats), demos), rel=1e-12)
     p = lik.unpack(z)
-    assert prior == pytest.approx(dense_gp_prior(lik.inducing, p.y, p.lam, p.beta, 0.05), rel=1e-10)
+    # Relative noise: s2 in units of each GP input's variance over the inducing points.
+    s2 = NOISE_RELATIVE * np.var(lik.inducing, axis=0) if relative_noise else NOISE
+    assert prior == pytest.approx(dense_gp_prior(lik.inducing, p.y, p.lam, p.beta, s2, output_scale), rel=1e-10)
     assert lik.value(z) == pytest.approx(ioc + prior, rel=1e-14)
     assert lik.inducing.shape == (10, 3)
 
 
-@pytest.mark.parametrize("seed", [0, 1])
-def test_objective_gradient_matches_finite_differences(seed: int) -> None:
+@pytest.mark.parametrize(
+    ("seed", "output_scale", "relative_noise"),
+    [(0, 1.0, False), (1, 1.0, False), (1, 0.2, False), (0, 3.0, True), (2, 1.0, True)],
+)
+def test_objective_gradient_matches_finite_differences(seed: int, output_scale: float, relative_noise: bool) -> None:
     # Every parameter: GP outputs y, log lambda, log beta and the linear weights (regularizer included).
-    _, _, _, _, lik, z = random_gp_problem(seed)
+    _, _, _, _, lik, z = random_gp_problem(seed, output_scale, relative_noise)
     value, grad = lik.value_and_grad(z)
     assert grad is not None and value == pytest.approx(lik.value(z), rel=1e-13)
     fd = np.empty_like(z)
@@ -103,6 +127,60 @@ def test_objective_gradient_matches_finite_differences(seed: int) -> None:
         e[i] = EPS
         fd[i] = (lik.value(z + e) - lik.value(z - e)) / (2 * EPS)
     np.testing.assert_allclose(grad, fd, rtol=1e-5, atol=1e-5 * np.max(np.abs(fd)))
+
+
+class ScaledState(BaseFeature):
+    """``c x_j``: a GP input with the units of :class:`LinearState` times ``c``."""
+
+    def __init__(self, indices: list[int], c: float) -> None:
+        self._inner, self._c = LinearState(indices), c
+
+    @property
+    def size(self) -> int:
+        return self._inner.size
+
+    @property
+    def labels(self) -> tuple[str, ...]:
+        return self._inner.labels
+
+    def evaluate(self, X: np.ndarray, U: np.ndarray) -> FeatureDerivatives:
+        d = self._inner.evaluate(X, U)
+        return FeatureDerivatives(d.f * self._c, d.fx * self._c, d.fu, d.fxx, d.fuu, d.fux)
+
+    def value(self, X: np.ndarray, U: np.ndarray) -> np.ndarray:
+        return self._inner.value(X, U) * self._c
+
+
+@pytest.mark.parametrize("relative_noise", [False, True])
+def test_relative_noise_keeps_the_gp_alive_on_inputs_of_tiny_scale(relative_noise: bool) -> None:
+    # The driving GP's failure: one input in units 1e-3 of the others (a squared heading) gets an initial
+    # lambda ~ 1e6 times larger, and with absolute noise exp(-1/2 s2 sum lambda) underflows, so every
+    # covariance between distinct points is 0 and the objective has no gradient in y. Relative noise makes
+    # the initial kernel, and so the IOC likelihood and its y-gradient, independent of the inputs' units.
+    dyn, demos, _, _, _, _ = random_gp_problem(0)
+    lin = [ActionSquared(), QuadraticSetpoint([1]), DummyRegularizer()]
+    w = [1.0, 0.5, 2.0]
+    grads, iocs = [], []
+    for c in (1.0, 1e-3):
+        lik = GPLikelihood(
+            dyn, [ScaledState([0, 1], c)], lin, demos, max_inducing=10, noise=3.0, relative_noise=relative_noise
+        )
+        z = lik.initial_point(w)
+        n = lik.inducing.shape[0]
+        off_diagonal = lik._kernel(lik.unpack(z))[~np.eye(n, dtype=bool)]
+        _, grad = lik.value_and_grad(z)
+        assert grad is not None
+        grads.append(grad[:n])
+        iocs.append(lik.parts(z)[0])
+        if relative_noise or c == 1.0:
+            assert off_diagonal.min() > 1e-6
+        else:
+            assert off_diagonal.max() < 1e-100
+    assert iocs[0] == pytest.approx(iocs[1], rel=1e-12)  # y = 0: the linear part alone
+    if relative_noise:
+        np.testing.assert_allclose(grads[1], grads[0], rtol=1e-8, atol=1e-10 * np.max(np.abs(grads[0])))
+    else:
+        assert np.max(np.abs(grads[1])) < 1e-100 < 1e-3 * np.max(np.abs(grads[0]))
 
 
 # ----------------------------------------------------------------------------- learning
@@ -174,6 +252,10 @@ def test_gp_configuration_errors() -> None:
         )
     with pytest.raises(ValueError, match="max_inducing"):
         LocalIOC(NAV, [LinearState([0, 1])], cost_model="gp", max_inducing=0)
+    with pytest.raises(ValueError, match="gp_output_scale"):
+        LocalIOC(NAV, [LinearState([0, 1])], cost_model="gp", gp_output_scale=0.0)
+    with pytest.raises(ValueError, match="output_scale"):
+        GPLikelihood(NAV, [LinearState([0, 1])], [DummyRegularizer()], list(nav_demos(0, 10)), output_scale=np.nan)
     with pytest.raises(ValueError, match="at least one GP feature"):
         GPLikelihood(NAV, [], [DummyRegularizer()], list(nav_demos(0, 10)))
     with pytest.raises(ValueError, match="inducing"):
@@ -211,3 +293,21 @@ def test_residual_gp_starts_at_the_linear_cost() -> None:
     fd = np.array([(lik.value(z + e) - lik.value(z - e)) / (2 * EPS) for e in EPS * np.eye(z.size)])
     np.testing.assert_allclose(grad, fd, rtol=1e-5, atol=1e-5 * np.max(np.abs(fd)))
     assert value == pytest.approx(lik.value(z), rel=1e-13)
+
+
+def test_fixed_linear_part_learns_only_the_gp_term() -> None:
+    # The residual GP on a fixed base: the linear weights stay exactly where they started (the linear IOC's
+    # solution), and only the GP outputs, kernel and regularizer move. Jointly, the same fit moves them.
+    demos = list(nav_demos(0, 10))
+    linear = LocalIOC(NAV, [LinearState([0, 1]), ActionSquared()], min_decrease=0.5).fit(demos)
+    w0 = linear.weights
+    common = dict(linear_features=[LinearState([0, 1]), ActionSquared()], init_weights=w0, max_inducing=20)
+    fixed = LocalIOC(NAV, [LinearState([0, 1])], "gp", gp_fixed_linear=True, max_iter=60, **common)
+    joint = LocalIOC(NAV, [LinearState([0, 1])], "gp", max_iter=60, **common)
+    fixed.fit(demos)
+    joint.fit(demos)
+    assert fixed.result_ is not None and joint.result_ is not None and fixed.result_.gp is not None
+    np.testing.assert_array_equal(fixed.result_.weights, w0)
+    assert np.max(np.abs(fixed.result_.gp.y)) > 1e-2  # the GP carries the trough the linear part cannot
+    assert np.max(np.abs(joint.result_.weights - w0)) > 1e-3
+    assert fixed.result_.log_likelihood > log_likelihood(NAV, linear, demos) + 10.0

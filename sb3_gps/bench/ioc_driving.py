@@ -12,7 +12,7 @@ Per style (aggressive, evasive, tailgater):
    weighting of the learner's features, small action noise) drives 16 training and 16 holdout examples of
    13 s (130 steps of 0.1 s) from random starts in one fixed traffic scenario;
 2. local IOC learns a linear cost (§4.4) and a GP cost (§4.5: a GP over the state features plus all features
-   linearly, a residual GP warm-started from the linear solution; :func:`make_learner`) from the training
+   linearly, a residual GP on the linear solution, which stays fixed; :func:`make_learner`) from the training
    examples alone;
 3. paths optimal under each learned cost (best iLQG optimum of the same cost-free initializations the
    demonstrator uses) are planned from the holdout starts and compared with the holdout demos by the
@@ -73,18 +73,24 @@ DEFAULT_OUT = Path("benchmarks/results/ioc/driving")
 MODELS = ("gp", "linear")
 MODEL_LABELS = {"gp": "learned (GP)", "linear": "learned (linear)", "holdout": "holdout demos"}
 # The GP fit: inducing points (evenly subsampled demo steps), L-BFGS-B iterations and restarts per
-# augmented-Lagrangian round (few: the fit starts at the linear solution, and one objective evaluation costs
-# ~0.4 s), the first regularizer weight tried from that warm start, and the kernel's input noise s2.
+# augmented-Lagrangian round, the first regularizer weight tried from the linear warm start, and the kernel's
+# input noise s2. The linear part stays at the linear IOC's weights (LocalIOC's gp_fixed_linear): fitted
+# jointly, the weights traded off against GP outputs that exist only near the demos, and the further the fit
+# converged the worse it extrapolated (aggressive, s2 = 3, 200 iterations: the planned paths drove at 240 km/h
+# against the demos' 156). On the fixed base 200 iterations are safe, and the fit no longer depends on an
+# early stop (40 iterations gave the earlier rows).
 GP_INDUCING = 50
-GP_MAX_ITER = 40
+GP_MAX_ITER = 200
 GP_MAX_RESTARTS = 1
 GP_GTOL = 1e-5
 GP_FTOL = 1e-8
 GP_REG_INIT_WARM = 1e-3
-# s2 = 0.3: on the aggressive demos (8 holdout starts) 0.1 let the GP lower the cost of speeding and of
-# passing close to cars (10.6 s behind, 15.0 s in front over 16 paths against 3.6 s and 4.7 s), and 1.0
-# shrank the GP outputs to |y| < 0.003, i.e. back to the linear cost.
-GP_NOISE = 0.3
+# The kernel's input noise s2, in units of each GP input's variance (GPLikelihood's relative_noise). In
+# absolute units the squared heading (variance ~1e-5) alone made exp(-1/2 s2 sum lambda) underflow, and the
+# GP term was exactly 0: the earlier "GP" rows were the linear cost re-fitted. s2 = 1 rather than 3 by the
+# training demos' IOC log-likelihood of the learned cost alone (aggressive: 4683 against -inf, some Q_uu not
+# positive definite without the regularizer).
+GP_NOISE = 1.0
 # The regularizer tolerance relative to the learned cost's scale, and the round limit: from the warm start
 # w_r is small from the first round on, and each round costs minutes.
 GP_REG_TOL = 1e-4
@@ -131,20 +137,26 @@ def make_learner(
     scenario: Scenario,
     quick: bool = False,
     warm_start: Array | None = None,
+    output_scale: float = 1.0,
 ) -> LocalIOC:
     """The local IOC learner of one cost model.
 
     The GP model is a residual GP: its linear part holds the state features too (§4.5's ``w^T f_l``), so
     that the cost extrapolates linearly away from the demos, where the zero-mean GP term reverts to 0, and
-    the GP models what the linear features miss. Started from the linear IOC's weights (``warm_start``)
-    with ``y = 0``, it begins at the linear solution.
+    the GP models what the linear features miss. The linear part stays at the linear IOC's weights
+    (``warm_start``), so away from the demos the cost is the linear IOC's; the GP starts at ``y = 0``, i.e.
+    exactly at the linear solution. Its input noise is relative to each input's variance (the inputs' scales
+    differ by 10^5) and its prior output scale is ``output_scale``.
 
     :param model: ``"gp"`` or ``"linear"``.
     :param dynamics: the ego dynamics.
     :param scenario: the traffic (the car-zone features move with it).
     :param quick: smoke-test settings (few iterations, a loose regularizer tolerance); not for results.
-    :param warm_start: ``"gp"`` only: initial weights of its linear part (state then action features), e.g.
-        the linear IOC's; ``None`` starts from ones.
+    :param warm_start: ``"gp"`` only: the (fixed) weights of its linear part (state then action features),
+        e.g. the linear IOC's; ``None`` means ones.
+    :param output_scale: ``"gp"`` only: the prior scale of the GP outputs in cost units, e.g.
+        :func:`per_step_cost_scale` of the linear cost (its weights are in the hundreds; the thesis' prior,
+        scale 1, would hold the GP term to a fraction of a percent of it).
     :return: the learner.
     :raises ValueError: on an unknown model.
     """
@@ -182,8 +194,23 @@ def make_learner(
         init_weights=warm_start,
         reg_init=reg_init,
         min_decrease=0.5,
+        gp_relative_noise=True,
+        gp_output_scale=output_scale,
+        gp_fixed_linear=True,
         **settings,
     )
+
+
+def per_step_cost_scale(cost: Cost, demos: Sequence[tuple[Array, Array]]) -> float:
+    """The standard deviation of a cost's per-step values along demos (the GP's prior output scale).
+
+    :param cost: the cost (e.g. the linear IOC's).
+    :param demos: ``(X[T + 1, 6], U[T, 2])`` pairs.
+    :return: the scale; 1 if the cost is constant along them.
+    """
+    steps = np.concatenate([np.asarray(cost.value(X, U))[:-1] for X, U in demos])
+    scale = float(np.std(steps))
+    return scale if np.isfinite(scale) and scale > 0.0 else 1.0
 
 
 def get_demos(style: str, scenario: Scenario, x0s: Array, T: int, seed: int, path: Path, noise: float) -> DrivingDemos:
@@ -466,12 +493,17 @@ def run(args: argparse.Namespace) -> tuple[dict[str, Any], str]:
             "action_noise": args.noise,
             "models": list(args.models),
             "gp": {
-                "form": "residual: GP over the state features plus all features linear, warm-started from linear",
+                "form": (
+                    "residual: GP over the state features plus all features linear, "
+                    "the linear part fixed at the linear IOC's weights"
+                ),
                 "max_inducing": GP_INDUCING if not args.quick else 20,
                 "max_iter": GP_MAX_ITER if not args.quick else 30,
                 "max_restarts": GP_MAX_RESTARTS,
                 "reg_init_warm": GP_REG_INIT_WARM,
                 "input_noise": GP_NOISE,
+                "input_noise_units": "variance of each GP input over the inducing points",
+                "output_scale": "std of the linear cost per training demo step",
                 "reg_tol": GP_REG_TOL,
                 "max_rounds": GP_MAX_ROUNDS,
             },
@@ -488,11 +520,14 @@ def run(args: argparse.Namespace) -> tuple[dict[str, Any], str]:
         # The linear fit first: its weights warm-start the GP's linear part (make_learner), and it is
         # fitted for that even when only the GP is asked for.
         warm: Array | None = None
-        warm_s = 0.0
+        warm_s, warm_scale = 0.0, 1.0
         order = ["linear"] if "gp" in args.models else []
         order += [m for m in args.models if m not in order]
         for model in order:
-            ioc = make_learner(model, dyn, scenario, args.quick, warm_start=warm if model == "gp" else None)
+            if model == "gp":
+                ioc = make_learner(model, dyn, scenario, args.quick, warm_start=warm, output_scale=warm_scale)
+            else:
+                ioc = make_learner(model, dyn, scenario, args.quick)
             start = time.perf_counter()
             try:
                 cost = ioc.fit(train.pairs())
@@ -504,6 +539,7 @@ def run(args: argparse.Namespace) -> tuple[dict[str, Any], str]:
             if model == "linear":
                 assert ioc.result_ is not None
                 warm, warm_s = ioc.result_.weights.copy(), fit_s
+                warm_scale = per_step_cost_scale(cost, train.pairs())
                 if model not in args.models:
                     continue
             start = time.perf_counter()
@@ -528,6 +564,8 @@ def run(args: argparse.Namespace) -> tuple[dict[str, Any], str]:
                 entry["models"][model]["gp_y_range"] = [float(res.gp.y.min()), float(res.gp.y.max())]
                 entry["models"][model]["warm_start"] = "linear" if warm is not None else "ones"
                 entry["models"][model]["warm_start_fit_seconds"] = warm_s
+                entry["models"][model]["gp_output_scale"] = warm_scale
+                entry["models"][model]["gp_beta"] = res.gp.beta
             logger.info("%s %s: %s (fit %.0fs, plan %.0fs)", style, model, stats[style][model], fit_s, plan_s)
         results["styles"][style] = entry
     table = report(results, stats, styles, list(args.models), out)

@@ -15,7 +15,12 @@ The inducing points are the feature vectors along the demos (evenly subsampled t
 dummy regularizer of §4.4, driven to zero by the augmented Lagrangian) are learned jointly by maximizing
 the local IOC log-likelihood (eq. 4.4) plus the GP log-prior::
 
-    log p(y, lambda, beta | F) = -1/2 y^T K^{-1} y - 1/2 log|K| - 1/2 tr(K^{-2}) - sum_k log(lambda_k + 1).
+    log p(y, lambda, beta | F) = -1/2 y^T K^{-1} y / sigma_y^2 - 1/2 log|K| - 1/2 tr(K^{-2}) - sum_k log(lambda_k + 1).
+
+``sigma_y`` (``output_scale``, default 1 as in the thesis) is the GP outputs' prior scale in cost units. The
+hyperprior terms hold ``beta`` near 1, so with ``sigma_y = 1`` the prior keeps ``|y|`` of order 1: right for
+costs of order 1, but a linear part whose weights are in the hundreds (the driving costs) then leaves the GP
+term no room. Setting ``sigma_y`` to the linear cost's own scale makes the prior invariant to the cost units.
 
 ``lambda`` and ``beta`` are optimized through their logarithms (they must stay positive). Note that
 ``beta`` cancels in the cost (``k_t`` and ``K`` both scale with it) and only acts through the prior.
@@ -42,21 +47,21 @@ from sb3_gps.ioc.features import Feature, FeatureBatch, evaluate_features, featu
 from sb3_gps.ioc.likelihood import CostExpansion, DemoBatch, laplace_pass, laplace_vjp, prepare_demos
 
 
-def _kernel_to(P: Array, F: Array, lam: Array, beta: float, noise: float) -> tuple[Array, Array]:
+def _kernel_to(P: Array, F: Array, lam: Array, beta: float, noise: float | Array) -> tuple[Array, Array]:
     """Covariances between points and inducing points (always "distinct", so the noise applies).
 
     :param P: points ``[..., m]``.
     :param F: inducing points ``[n, m]``.
     :param lam: ARD weights ``[m]``.
     :param beta: kernel scale.
-    :param noise: input noise ``s2``.
+    :param noise: input noise ``s2``, one value or one per feature ``[m]``.
     :return: ``k[..., n]`` and the differences ``P - F``, ``[..., n, m]``.
     """
     diff = P[..., None, :] - F
     return beta * np.exp(-0.5 * np.sum(lam * (diff**2 + noise), axis=-1)), diff
 
 
-def _kernel_values_to(P: Array, F: Array, lam: Array, beta: float, noise: float) -> Array:
+def _kernel_values_to(P: Array, F: Array, lam: Array, beta: float, noise: float | Array) -> Array:
     """The covariances of :func:`_kernel_to` without the differences, by one matrix product.
 
     Expanding ``sum_k lam_k (p_k - f_k)^2 = p.lam p - 2 (lam p).f + f.lam f`` replaces the ``[..., n, m]``
@@ -67,14 +72,14 @@ def _kernel_values_to(P: Array, F: Array, lam: Array, beta: float, noise: float)
     :param F: inducing points ``[n, m]``.
     :param lam: ARD weights ``[m]``.
     :param beta: kernel scale.
-    :param noise: input noise ``s2``.
+    :param noise: input noise ``s2``, one value or one per feature ``[m]``.
     :return: ``k[..., n]``.
     """
     sq = (P**2) @ lam
     d2 = sq[..., None] - 2.0 * ((P * lam) @ F.T) + ((F**2) @ lam)
     # Rounding can push tiny squared distances below zero.
     np.maximum(d2, 0.0, out=d2)
-    return beta * np.exp(-0.5 * (d2 + noise * np.sum(lam)))
+    return beta * np.exp(-0.5 * (d2 + np.sum(lam * noise)))
 
 
 def _sandwich(F: Array, H: Array, G: Array) -> Array:
@@ -107,7 +112,7 @@ class GPCost(BaseCost):
     :param alpha: ``K^{-1} y`` ``[n]``.
     :param lam: ARD weights ``[m]`` (positive).
     :param beta: kernel scale (positive).
-    :param noise: input noise ``s2`` (non-negative).
+    :param noise: input noise ``s2`` (non-negative): one value, or one per GP input ``[m]``.
     :param linear_features: extra linearly weighted feature blocks (may be empty).
     :param weights: their weights.
     :raises ValueError: on inconsistent shapes or invalid parameters.
@@ -120,7 +125,7 @@ class GPCost(BaseCost):
         alpha: ArrayLike,
         lam: ArrayLike,
         beta: float,
-        noise: float,
+        noise: float | ArrayLike,
         linear_features: Sequence[Feature] = (),
         weights: ArrayLike = (),
     ) -> None:
@@ -133,20 +138,22 @@ class GPCost(BaseCost):
         a = np.asarray(alpha, dtype=np.float64)
         la = np.asarray(lam, dtype=np.float64)
         w = np.asarray(weights, dtype=np.float64)
+        s2 = np.asarray(noise, dtype=np.float64)
         if F.ndim != 2 or F.shape[1] != m or F.shape[0] < 1:
             raise ValueError(f"inducing must have shape [n >= 1, m={m}], got {F.shape}")
         if a.shape != (F.shape[0],):
             raise ValueError(f"alpha must have shape [n={F.shape[0]}], got {a.shape}")
-        if la.shape != (m,) or np.any(la <= 0.0) or beta <= 0.0 or noise < 0.0:
+        if la.shape != (m,) or np.any(la <= 0.0) or beta <= 0.0 or s2.shape not in ((), (m,)) or np.any(s2 < 0.0):
             raise ValueError(f"need lam[{m}] > 0, beta > 0, noise >= 0; got lam={la}, beta={beta}, noise={noise}")
         k_lin = sum(int(f.size) for f in self._linear)
         if w.shape != (k_lin,):
             raise ValueError(f"need one weight per linear scalar feature ({k_lin}), got shape {w.shape}")
-        for name, arr in (("inducing", F), ("alpha", a), ("lam", la), ("weights", w)):
+        for name, arr in (("inducing", F), ("alpha", a), ("lam", la), ("noise", s2), ("weights", w)):
             if not np.all(np.isfinite(arr)):
                 raise ValueError(f"{name} has non-finite entries")
         self._F, self._alpha, self._lam = F, a, la
-        self._beta, self._noise = float(beta), float(noise)
+        self._beta = float(beta)
+        self._noise: float | Array = float(s2) if s2.ndim == 0 else s2
         self._w = w
         self._splits = np.cumsum([int(f.size) for f in self._linear])[:-1] if self._linear else np.array([], int)
 
@@ -171,9 +178,9 @@ class GPCost(BaseCost):
         return self._beta
 
     @property
-    def noise(self) -> float:
-        """Input noise ``s2``."""
-        return self._noise
+    def noise(self) -> float | Array:
+        """Input noise ``s2``: one value, or one per GP input."""
+        return self._noise if isinstance(self._noise, float) else self._noise.copy()
 
     @property
     def weights(self) -> Array:
@@ -286,6 +293,13 @@ class GPLikelihood:
     :param max_inducing: at most this many inducing points, evenly subsampled from all demo steps.
     :param noise: kernel input noise ``s2``, in squared feature units (default 0.1, for features of order 1;
         much smaller values let the GP put sharp curvature exactly at the demo states and overfit).
+    :param output_scale: prior scale ``sigma_y`` of the GP outputs, in cost units (positive; default 1).
+    :param relative_noise: read ``noise`` in units of each GP input's variance over the inducing points, i.e.
+        ``s2_k = noise var_k``, as if the inputs were standardized. The initial ``lambda_k = 1 / (m var_k)``
+        then makes the noise factor ``exp(-noise / 2)`` whatever the inputs' scales. With absolute noise, one
+        input that barely varies (``var_k`` ~ 1e-5, e.g. a squared heading) gets a ``lambda_k`` so large that
+        ``exp(-1/2 s2 sum_k lambda_k)`` underflows: every covariance between distinct points is 0 and the GP
+        term vanishes.
     :raises ValueError: on bad demos, features, or constants.
     """
 
@@ -297,14 +311,18 @@ class GPLikelihood:
         demos: Sequence[tuple[Array, Array]],
         max_inducing: int = 200,
         noise: float = 0.1,
+        output_scale: float = 1.0,
+        relative_noise: bool = False,
     ) -> None:
         gp_feats, lin_feats = list(gp_features), list(linear_features)
         if not gp_feats or not lin_feats:
             raise ValueError("GPLikelihood needs at least one GP feature and one linear feature")
         if max_inducing < 1 or noise < 0.0 or not math.isfinite(noise):
             raise ValueError(f"need max_inducing >= 1 and a finite noise >= 0, got {max_inducing}, {noise}")
+        if not (math.isfinite(output_scale) and output_scale > 0.0):
+            raise ValueError(f"output_scale must be a finite positive number, got {output_scale}")
         self._gp_features, self._linear = gp_feats, lin_feats
-        self._noise = float(noise)
+        self._inv_var_y = 1.0 / float(output_scale) ** 2
         self._batches: list[_GPBatch] = []
         for b in prepare_demos(dynamics, demos):
             ndx, nu = b.A.shape[-1], b.B.shape[-1]
@@ -325,6 +343,10 @@ class GPLikelihood:
         idx = np.unique(np.round(np.linspace(0, points.shape[0] - 1, min(max_inducing, points.shape[0]))).astype(int))
         self._F = points[idx]
         self._n, self._m = self._F.shape
+        self._noise: float | Array = float(noise)
+        if relative_noise:
+            var = np.var(self._F, axis=0)
+            self._noise = float(noise) * np.where(var > 1e-12, var, 1.0)
         self._K_lin = sum(int(f.size) for f in lin_feats)
         # Squared differences between inducing points and the mask of distinct pairs (noise applies there).
         self._Dsq = (self._F[:, None, :] - self._F[None, :, :]) ** 2
@@ -474,7 +496,12 @@ class GPLikelihood:
 
     def _log_prior(self, p: GPParams, alpha: Array, K_inv: Array, chol: Array) -> float:
         log_det = 2.0 * float(np.sum(np.log(np.abs(np.diag(chol)))))
-        return float(-0.5 * p.y @ alpha - 0.5 * log_det - 0.5 * np.sum(K_inv * K_inv) - np.sum(np.log1p(p.lam)))
+        return float(
+            -0.5 * self._inv_var_y * (p.y @ alpha)
+            - 0.5 * log_det
+            - 0.5 * np.sum(K_inv * K_inv)
+            - np.sum(np.log1p(p.lam))
+        )
 
     def positive_definite(self, z: ArrayLike) -> bool:
         """Whether the objective is defined (``K`` and every ``Q_uu`` positive definite).
@@ -565,8 +592,10 @@ class GPLikelihood:
             g_lam -= np.einsum("nt,ntk->k", np.sum(ka, axis=-1), diag_bar)
         # alpha = K^{-1} y: d alpha = K^{-1} (dy - dK alpha).
         Ka = K_inv @ a
-        g_y = Ka - alpha  # IOC part, then the prior's -1/2 y^T K^{-1} y
-        K_bar = -np.outer(Ka, alpha) + 0.5 * np.outer(alpha, alpha) - 0.5 * K_inv + K_inv @ K_inv @ K_inv
+        g_y = Ka - self._inv_var_y * alpha  # IOC part, then the prior's -1/2 y^T K^{-1} y / sigma_y^2
+        K_bar = (
+            -np.outer(Ka, alpha) + 0.5 * self._inv_var_y * np.outer(alpha, alpha) - 0.5 * K_inv + K_inv @ K_inv @ K_inv
+        )
         K_bar = 0.5 * (K_bar + K_bar.T)
         # dK / dlambda_k = -1/2 K (Dsq_k + s2 [i != j]); dK / dbeta = K / beta.
         g_lam += -0.5 * np.einsum("ij,ijk->k", K_bar * K, self._Dsq + self._noise * self._offdiag[..., None])

@@ -225,6 +225,17 @@ class LocalIOC:
         steps (default 200; each objective evaluation costs ``O(max_inducing^3)``).
     :param gp_noise: ``"gp"`` only: the kernel's input noise ``s2`` in squared feature units (default 0.1,
         for features of order 1).
+    :param gp_output_scale: ``"gp"`` only: the prior scale ``sigma_y`` of the GP outputs in cost units
+        (default 1, the thesis' prior; :class:`~sb3_gps.ioc.gp.GPLikelihood`). Set it to the scale of the
+        linear part's cost when that is far from 1, or the prior leaves the GP term no room.
+    :param gp_relative_noise: ``"gp"`` only: ``gp_noise`` is in units of each GP input's variance over the
+        inducing points, as if the inputs were standardized (default ``False``: squared feature units). Use it
+        when the GP inputs have very different scales; see :class:`~sb3_gps.ioc.gp.GPLikelihood`.
+    :param gp_fixed_linear: ``"gp"`` only: keep the linear part at ``init_weights`` and learn only the GP term
+        (with the regularizer). With the linear IOC's weights this is a residual GP on a fixed base: away from
+        the demos, where the zero-mean GP term reverts to 0, the cost is the linear IOC's. Re-fitting the linear
+        weights jointly lets them trade off against GP outputs that only exist near the demos (default
+        ``False``: learned jointly, as in §4.5).
     :raises ValueError: on an unknown cost model, no features, or bad constants.
     """
 
@@ -248,6 +259,9 @@ class LocalIOC:
         ftol: float = 1e-12,
         max_inducing: int = 200,
         gp_noise: float = 0.1,
+        gp_output_scale: float = 1.0,
+        gp_relative_noise: bool = False,
+        gp_fixed_linear: bool = False,
     ) -> None:
         if cost_model not in ("linear", "gp"):
             raise ValueError(f"unknown cost_model {cost_model!r}; available: 'linear', 'gp'")
@@ -268,6 +282,8 @@ class LocalIOC:
             )
         if max_inducing < 1 or gp_noise < 0.0 or not math.isfinite(gp_noise):
             raise ValueError(f"need max_inducing >= 1 and a finite gp_noise >= 0, got {max_inducing}, {gp_noise}")
+        if not (math.isfinite(gp_output_scale) and gp_output_scale > 0.0):
+            raise ValueError(f"gp_output_scale must be a finite positive number, got {gp_output_scale}")
         self.dynamics = dynamics
         self.features = tuple(feats)
         self.linear_features = tuple(lin_feats)
@@ -296,6 +312,9 @@ class LocalIOC:
         self.ftol = float(ftol)
         self.max_inducing = int(max_inducing)
         self.gp_noise = float(gp_noise)
+        self.gp_output_scale = float(gp_output_scale)
+        self.gp_relative_noise = bool(gp_relative_noise)
+        self.gp_fixed_linear = bool(gp_fixed_linear)
         self.result_: IOCResult | None = None
 
     # ------------------------------------------------------------------ pieces
@@ -313,8 +332,11 @@ class LocalIOC:
                 )
         return reg
 
-    def _solve_round(self, objective: _Objective, z0: Array, mu: float, lam: float) -> tuple[Array, ALRound]:
-        """Maximize ``L / n - 1/2 mu w_r^2 + lam w_r`` over ``z`` (``w_r = z[-1] >= 0``) from ``z0``."""
+    def _solve_round(
+        self, objective: _Objective, z0: Array, mu: float, lam: float, frozen: slice | None = None
+    ) -> tuple[Array, ALRound]:
+        """Maximize ``L / n - 1/2 mu w_r^2 + lam w_r`` over ``z`` (``w_r = z[-1] >= 0``) from ``z0``, with the
+        entries ``z[frozen]`` held at their values in ``z0``."""
         n = float(objective.num_steps)
         state = _RoundState(best_z=z0.copy())
 
@@ -335,7 +357,10 @@ class LocalIOC:
                 state.best_f, state.best_z = f, z.copy()
             return f, grad
 
-        bounds = [(None, None)] * (z0.size - 1) + [(0.0, None)]
+        bounds: list[tuple[float | None, float | None]] = [(None, None)] * (z0.size - 1) + [(0.0, None)]
+        if frozen is not None:
+            for i in range(*frozen.indices(z0.size - 1)):
+                bounds[i] = (float(z0[i]), float(z0[i]))
         iters = 0
         message = ""
         z = z0.copy()
@@ -373,9 +398,10 @@ class LocalIOC:
         return z, ALRound(mu, lam, float(z[-1]), value, iters, state.evals, state.infeasible, restarts, message)
 
     def _augmented_lagrangian(
-        self, objective: _Objective, z: Array, scale: Callable[[Array], float]
+        self, objective: _Objective, z: Array, scale: Callable[[Array], float], frozen: slice | None = None
     ) -> tuple[Array, float, list[ALRound], bool]:
-        """§4.4's schedule from ``z`` (``w_r = z[-1]`` found by doubling); returns ``(z, w_r0, rounds, converged)``."""
+        """§4.4's schedule from ``z`` (``w_r = z[-1]`` found by doubling), ``z[frozen]`` held fixed; returns
+        ``(z, w_r0, rounds, converged)``."""
         reg0 = self._initial_regularizer(objective, z)
         logger.info("IOC: initial regularizer weight %g", reg0)
         z = np.append(z[:-1], reg0)
@@ -383,7 +409,7 @@ class LocalIOC:
         rounds: list[ALRound] = []
         prev_reg = reg0
         for _ in range(self.max_rounds):
-            z, info = self._solve_round(objective, z, mu, lam)
+            z, info = self._solve_round(objective, z, mu, lam, frozen)
             rounds.append(info)
             reg = float(z[-1])
             logger.debug(
@@ -456,9 +482,13 @@ class LocalIOC:
             demos,
             max_inducing=self.max_inducing,
             noise=self.gp_noise,
+            output_scale=self.gp_output_scale,
+            relative_noise=self.gp_relative_noise,
         )
         z0 = lik.initial_point(np.append(self.init_weights, 0.0))
-        z, reg0, rounds, converged = self._augmented_lagrangian(lik, z0, lik.cost_scale)
+        # The linear weights are the last entries of z but the regularizer's.
+        frozen = slice(lik.size - 1 - self.init_weights.size, lik.size - 1) if self.gp_fixed_linear else None
+        z, reg0, rounds, converged = self._augmented_lagrangian(lik, z0, lik.cost_scale, frozen)
         params = lik.unpack(z)
         z_free = z.copy()
         z_free[-1] = 0.0
