@@ -144,7 +144,9 @@ class GPCost(BaseCost):
         if a.shape != (F.shape[0],):
             raise ValueError(f"alpha must have shape [n={F.shape[0]}], got {a.shape}")
         if la.shape != (m,) or np.any(la <= 0.0) or beta <= 0.0 or s2.shape not in ((), (m,)) or np.any(s2 < 0.0):
-            raise ValueError(f"need lam[{m}] > 0, beta > 0, noise >= 0; got lam={la}, beta={beta}, noise={noise}")
+            raise ValueError(
+                f"need lam[{m}] > 0, beta > 0, noise >= 0 (one value or {m}); got lam={la}, beta={beta}, noise={s2}"
+            )
         k_lin = sum(int(f.size) for f in self._linear)
         if w.shape != (k_lin,):
             raise ValueError(f"need one weight per linear scalar feature ({k_lin}), got shape {w.shape}")

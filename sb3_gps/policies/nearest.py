@@ -16,6 +16,7 @@ from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
 
 import numpy as np
+from numpy.typing import NDArray
 
 from sb3_gps.dynamics.base import Array
 from sb3_gps.policies.gaussian_mlp import ObservationJacobian
@@ -60,11 +61,11 @@ class NearestControllerTable:
         scale = np.maximum(o_all.std(axis=0), 1e-6)
         return cls(o_all, np.concatenate(u), np.concatenate(K), scale)
 
-    def nearest(self, obs: Array) -> Array:
+    def nearest(self, obs: Array) -> NDArray[np.intp]:
         """Index of the nearest stored point of each observation ``[..., nobs]`` -> ``[...]``."""
         o = np.asarray(obs, dtype=np.float64)
         z = o[..., None, :] / self.scale - self.obs_ref / self.scale
-        return np.asarray(np.argmin(np.einsum("...mi,...mi->...m", z, z), axis=-1))
+        return np.asarray(np.argmin(np.einsum("...mi,...mi->...m", z, z), axis=-1), dtype=np.intp)
 
     def act(self, obs: Array) -> Array:
         """The nearest point's feedback law at observations ``[..., nobs]`` -> actions ``[..., nu]`` (unclipped)."""

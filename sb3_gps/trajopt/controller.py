@@ -329,7 +329,7 @@ class LinearGaussianController:
             return chol_inv
         return self._chol_inv
 
-    def _gauss_log_prob(self, diff: Array, t_index: Array | slice) -> Array:
+    def _gauss_log_prob(self, diff: Array, t_index: slice) -> Array:
         """``log N(diff; 0, cov[t])`` with ``diff[..., n_t, nu]`` aligned with ``t_index``."""
         L_inv = self._inverse_chol()[t_index]
         z = np.einsum("tij,...tj->...ti", L_inv, diff)
