@@ -86,7 +86,7 @@ GP_GTOL = 1e-5
 GP_FTOL = 1e-8
 GP_REG_INIT_WARM = 1e-3
 # The kernel's input noise s2, in units of each GP input's variance (GPLikelihood's relative_noise). In
-# absolute units the squared heading (variance ~1e-5) alone made exp(-1/2 s2 sum lambda) underflow, and the
+# absolute units the squared heading (variance ~1e-6) alone made exp(-1/2 s2 sum lambda) underflow, and the
 # GP term was exactly 0: the earlier "GP" rows were the linear cost re-fitted. s2 = 1 rather than 3 by the
 # training demos' IOC log-likelihood of the learned cost alone (aggressive: 4683 against -inf, some Q_uu not
 # positive definite without the regularizer).
@@ -524,10 +524,10 @@ def run(args: argparse.Namespace) -> tuple[dict[str, Any], str]:
         order = ["linear"] if "gp" in args.models else []
         order += [m for m in args.models if m not in order]
         for model in order:
-            if model == "gp":
-                ioc = make_learner(model, dyn, scenario, args.quick, warm_start=warm, output_scale=warm_scale)
-            else:
-                ioc = make_learner(model, dyn, scenario, args.quick)
+            gp = model == "gp"
+            ioc = make_learner(
+                model, dyn, scenario, args.quick, warm_start=warm if gp else None, output_scale=warm_scale
+            )
             start = time.perf_counter()
             try:
                 cost = ioc.fit(train.pairs())

@@ -299,7 +299,7 @@ class GPLikelihood:
     :param relative_noise: read ``noise`` in units of each GP input's variance over the inducing points, i.e.
         ``s2_k = noise var_k``, as if the inputs were standardized. The initial ``lambda_k = 1 / (m var_k)``
         then makes the noise factor ``exp(-noise / 2)`` whatever the inputs' scales. With absolute noise, one
-        input that barely varies (``var_k`` ~ 1e-5, e.g. a squared heading) gets a ``lambda_k`` so large that
+        input that barely varies (``var_k`` ~ 1e-6, e.g. a squared heading) gets a ``lambda_k`` so large that
         ``exp(-1/2 s2 sum_k lambda_k)`` underflows: every covariance between distinct points is 0 and the GP
         term vanishes.
     :raises ValueError: on bad demos, features, or constants.
