@@ -21,6 +21,7 @@ from sb3_gps.envs.driving import (
     classify_style,
     path_stats,
     sample_initial_states,
+    tolerance_ratios,
     within_tolerance,
 )
 
@@ -138,5 +139,9 @@ def test_path_stats_and_style_check() -> None:
     assert ok == {"speed": True, "time_behind": True, "time_front": True}
     assert not within_tolerance(PathStats(142.0, 5.6, 4.6, 16), refs["b"])["speed"]
     assert not within_tolerance(PathStats(150.0, 5.6, 3.0, 16), refs["b"])["time_behind"]
+    # The ratios behind the check: 7.5 km/h is 5 % of 150, and 1.5 s is the time tolerance below 6 s.
+    ratios = tolerance_ratios(PathStats(157.5, 4.75, 0.0, 16), refs["b"])
+    assert ratios == pytest.approx({"speed": 1.0, "time_behind": 0.5, "time_front": 2.0})
+    assert tolerance_ratios(PathStats(0.0, 20.0, 3.0, 16), refs["c"])["time_behind"] == pytest.approx(3.2)
     with pytest.raises(ValueError):
         path_stats([], sc, dt)

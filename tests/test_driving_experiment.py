@@ -27,7 +27,8 @@ os.environ.setdefault("SDL_VIDEODRIVER", "offscreen")
 
 BENCHMARKS = Path(__file__).resolve().parents[1] / "benchmarks"
 STYLES = ("aggressive", "evasive", "tailgater")
-QUICK = ["--n-train", "2", "--n-holdout", "1", "--horizon", "20", "--models", "linear", "gp", "--quick"]
+# One GP noise: the choice between several (cross-validation) has its own test.
+QUICK = "--n-train 2 --n-holdout 1 --horizon 20 --models linear gp --quick --gp-noise 1".split()
 
 
 def _load(name: str) -> ModuleType:
@@ -151,3 +152,32 @@ def test_cli_subcommand_has_exactly_the_experiments_options(capsys: pytest.Captu
 def test_list_mentions_the_driving_experiment(capsys: pytest.CaptureFixture[str]) -> None:
     assert cli.main(["list"]) == 0
     assert "ioc-driving" in capsys.readouterr().out
+
+
+@pytest.mark.slow
+def test_gp_noise_is_chosen_by_cross_validation_on_the_training_demos(tmp_path: Path) -> None:
+    out = tmp_path / "driving"
+    argv = ["--styles", "tailgater", "--n-train", "4", "--n-holdout", "1", "--horizon", "20", "--quick"]
+    _via_cli([*argv, "--gp-noise", "0.3", "10", "--no-gif", "--out", str(out)])
+    results = json.loads((out / "results.json").read_text())
+    assert results["settings"]["gp"]["input_noise_candidates"] == [0.3, 10.0]
+    gp = results["styles"]["tailgater"]["models"]["gp"]
+    records = gp["gp_input_noise_selection"]
+    assert [r["input_noise"] for r in records] == [0.3, 10.0]
+    # Recomputed here: each candidate's pooled validation paths against all 4 training demos.
+    train = ioc_driving.DrivingDemos.load(out / "demos" / "tailgater_train.npz")
+    reference = ioc_driving.path_stats(train.pairs(), train.scenario, train.dt)
+    for r in records:
+        assert not r["failed"] and r["stats"]["n_paths"] == 4
+        ratios = ioc_driving.tolerance_ratios(ioc_driving.PathStats(**r["stats"]), reference)
+        assert ratios == pytest.approx(r["tolerance_ratios"]) and r["score"] == pytest.approx(max(ratios.values()))
+    best = min(records, key=lambda r: (r["score"], sum(r["tolerance_ratios"].values())))
+    assert gp["gp_input_noise"] == best["input_noise"]
+
+
+def test_bad_gp_noise_options_are_rejected_before_anything_is_written(tmp_path: Path) -> None:
+    with pytest.raises(SystemExit, match="--gp-noise values must be positive"):
+        _via_cli(["--gp-noise", "1", "-2", "--out", str(tmp_path)])
+    with pytest.raises(SystemExit, match="needs --cv-folds and --n-train of at least 2"):
+        _via_cli(["--gp-noise", "1", "3", "--cv-folds", "1", "--out", str(tmp_path)])
+    assert not any(tmp_path.iterdir())

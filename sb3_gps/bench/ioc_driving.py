@@ -13,7 +13,8 @@ Per style (aggressive, evasive, tailgater):
    13 s (130 steps of 0.1 s) from random starts in one fixed traffic scenario;
 2. local IOC learns a linear cost (§4.4) and a GP cost (§4.5: a GP over the state features plus all features
    linearly, a residual GP on the linear solution, which stays fixed; :func:`make_learner`) from the training
-   examples alone;
+   examples alone; the GP's input noise is chosen among ``--gp-noise`` by cross-validation on the training
+   examples (:func:`select_gp_noise`);
 3. paths optimal under each learned cost (best iLQG optimum of the same cost-free initializations the
    demonstrator uses) are planned from the holdout starts and compared with the holdout demos by the
    Table 4.1 statistics (:mod:`sb3_gps.envs.driving.evaluation`);
@@ -63,6 +64,7 @@ from sb3_gps.envs.driving import (
     path_stats,
     plan_path,
     sample_initial_states,
+    tolerance_ratios,
     within_tolerance,
 )
 from sb3_gps.ioc import IOCOptimizationError, LocalIOC
@@ -87,10 +89,14 @@ GP_FTOL = 1e-8
 GP_REG_INIT_WARM = 1e-3
 # The kernel's input noise s2, in units of each GP input's variance (GPLikelihood's relative_noise). In
 # absolute units the squared heading (variance ~1e-6) alone made exp(-1/2 s2 sum lambda) underflow, and the
-# GP term was exactly 0: the earlier "GP" rows were the linear cost re-fitted. s2 = 1 rather than 3 by the
-# training demos' IOC log-likelihood of the learned cost alone (aggressive: 4683 against -inf, some Q_uu not
-# positive definite without the regularizer).
+# GP term was exactly 0: the earlier "GP" rows were the linear cost re-fitted. s2 sets how far the GP reaches
+# from the demo states, and with it how far the learned cost bends away from the linear one, so it is chosen
+# per style by cross-validation on the training demos alone (select_gp_noise): GP_NOISE_FOLDS folds, each
+# candidate's paths planned from the held-out fold's starts, scored by the Table 4.1 statistics against those
+# demos. GP_NOISE is the value a single-candidate run uses.
 GP_NOISE = 1.0
+GP_NOISE_CANDIDATES = (0.3, 1.0, 3.0, 10.0)
+GP_NOISE_FOLDS = 2
 # The regularizer tolerance relative to the learned cost's scale, and the round limit: from the warm start
 # w_r is small from the first round on, and each round costs minutes.
 GP_REG_TOL = 1e-4
@@ -138,6 +144,7 @@ def make_learner(
     quick: bool = False,
     warm_start: Array | None = None,
     output_scale: float = 1.0,
+    gp_noise: float = GP_NOISE,
 ) -> LocalIOC:
     """The local IOC learner of one cost model.
 
@@ -157,6 +164,7 @@ def make_learner(
     :param output_scale: ``"gp"`` only: the prior scale of the GP outputs in cost units, e.g.
         :func:`per_step_cost_scale` of the linear cost (its weights are in the hundreds; the thesis' prior,
         scale 1, would hold the GP term to a fraction of a percent of it).
+    :param gp_noise: ``"gp"`` only: the kernel's input noise ``s2`` in units of each input's variance.
     :return: the learner.
     :raises ValueError: on an unknown model.
     """
@@ -183,7 +191,6 @@ def make_learner(
             max_inducing=GP_INDUCING,
             max_rounds=GP_MAX_ROUNDS,
             reg_tol=GP_REG_TOL,
-            gp_noise=GP_NOISE,
         )
     )
     return LocalIOC(
@@ -197,6 +204,7 @@ def make_learner(
         gp_relative_noise=True,
         gp_output_scale=output_scale,
         gp_fixed_linear=True,
+        gp_noise=gp_noise,
         **settings,
     )
 
@@ -211,6 +219,99 @@ def per_step_cost_scale(cost: Cost, demos: Sequence[tuple[Array, Array]]) -> flo
     steps = np.concatenate([np.asarray(cost.value(X, U))[:-1] for X, U in demos])
     scale = float(np.std(steps))
     return scale if np.isfinite(scale) and scale > 0.0 else 1.0
+
+
+def _fit_or_none(ioc: LocalIOC, pairs: Sequence[tuple[Array, Array]], what: str) -> Cost | None:
+    """``ioc.fit(pairs)``, or ``None`` with a warning when the IOC optimization fails.
+
+    :param ioc: the learner.
+    :param pairs: ``(X, U)`` demos.
+    :param what: what is fitted, for the warning.
+    :return: the learned cost, or ``None``.
+    """
+    try:
+        return ioc.fit(pairs)
+    except IOCOptimizationError as exc:
+        logger.warning("%s: IOC failed: %s", what, exc)
+        return None
+
+
+def select_gp_noise(
+    style: str,
+    pairs: Sequence[tuple[Array, Array]],
+    scenario: Scenario,
+    dynamics: DrivingDynamics,
+    candidates: Sequence[float],
+    folds: int,
+    quick: bool = False,
+) -> tuple[float, list[dict[str, Any]]]:
+    """The GP's input noise ``s2`` by cross-validation on the training demos (the holdout is not looked at).
+
+    Demo ``i`` is in validation fold ``i mod folds``. Per fold, the linear IOC and, on its weights, the GP of
+    every candidate are fitted to the other folds' demos (as :func:`run` fits them to all), and paths are
+    planned from the validation demos' starts. Each candidate's paths, pooled over the folds, are compared
+    with all the training demos by the Table 4.1 statistics; its score is the largest error as a fraction of
+    its tolerance (:func:`~sb3_gps.envs.driving.tolerance_ratios`), so a score of at most 1 means the
+    acceptance check would pass. The lowest score wins, ties going to the lower sum of ratios.
+
+    :param style: the style (for the log).
+    :param pairs: the training demos, ``(X[T + 1, 6], U[T, 2])``.
+    :param scenario: the traffic.
+    :param dynamics: the ego dynamics.
+    :param candidates: the values of ``s2`` tried (relative to each input's variance).
+    :param folds: the number of folds (at most the number of demos).
+    :param quick: smoke-test IOC settings.
+    :return: the chosen ``s2`` and one record per candidate (its pooled statistics, ratios, score, seconds).
+        With a single candidate that candidate and no records; if every candidate's fit fails, :data:`GP_NOISE`.
+    :raises ValueError: with fewer than 2 folds or 2 demos.
+    """
+    if len(candidates) == 1:
+        return float(candidates[0]), []
+    folds = min(folds, len(pairs))
+    if folds < 2:
+        raise ValueError(f"choosing the GP noise by cross-validation needs 2 folds and 2 demos, got {folds}")
+    T = np.shape(pairs[0][1])[0]
+    planned: dict[float, list[tuple[Array, Array]]] = {float(c): [] for c in candidates}
+    seconds = dict.fromkeys(planned, 0.0)
+    failed: set[float] = set()
+    for fold in range(folds):
+        validation = [p for i, p in enumerate(pairs) if i % folds == fold]
+        fitting = [p for i, p in enumerate(pairs) if i % folds != fold]
+        linear_ioc = make_learner("linear", dynamics, scenario, quick)
+        linear = _fit_or_none(linear_ioc, fitting, f"{style} fold {fold} linear")
+        if linear is None or linear_ioc.result_ is None:
+            failed.update(planned)
+            break
+        warm, scale = linear_ioc.result_.weights.copy(), per_step_cost_scale(linear, fitting)
+        for s2 in planned:
+            if s2 in failed:
+                continue
+            start = time.perf_counter()
+            ioc = make_learner("gp", dynamics, scenario, quick, warm_start=warm, output_scale=scale, gp_noise=s2)
+            cost = _fit_or_none(ioc, fitting, f"{style} fold {fold} GP s2={s2:g}")
+            if cost is None:
+                failed.add(s2)
+                continue
+            planned[s2] += [(p.X, p.U) for p in (plan_path(dynamics, cost, scenario, X[0], T) for X, _ in validation)]
+            seconds[s2] += time.perf_counter() - start
+    reference = path_stats(pairs, scenario, dynamics.dt)
+    records: list[dict[str, Any]] = []
+    for s2, paths in planned.items():
+        record: dict[str, Any] = {"input_noise": s2, "seconds": seconds[s2]}
+        if s2 in failed:
+            record.update(score=float("inf"), failed=True)
+        else:
+            stats = path_stats(paths, scenario, dynamics.dt)
+            ratios = tolerance_ratios(stats, reference)
+            record.update(stats=stats.as_dict(), tolerance_ratios=ratios, score=max(ratios.values()), failed=False)
+            logger.info("%s GP s2=%g, cross-validated: %s, score %.2f", style, s2, stats, record["score"])
+        records.append(record)
+    usable = [r for r in records if not r["failed"]]
+    if not usable:
+        logger.warning("%s: every GP noise candidate failed; using s2 = %g", style, GP_NOISE)
+        return GP_NOISE, records
+    best = min(usable, key=lambda r: (r["score"], sum(r["tolerance_ratios"].values())))
+    return float(best["input_noise"]), records
 
 
 def get_demos(style: str, scenario: Scenario, x0s: Array, T: int, seed: int, path: Path, noise: float) -> DrivingDemos:
@@ -501,8 +602,12 @@ def run(args: argparse.Namespace) -> tuple[dict[str, Any], str]:
                 "max_iter": GP_MAX_ITER if not args.quick else 30,
                 "max_restarts": GP_MAX_RESTARTS,
                 "reg_init_warm": GP_REG_INIT_WARM,
-                "input_noise": GP_NOISE,
+                "input_noise_candidates": list(args.gp_noise),
                 "input_noise_units": "variance of each GP input over the inducing points",
+                "input_noise_selection": (
+                    f"{args.cv_folds}-fold cross-validation on the training demos: the lowest largest "
+                    "Table 4.1 error as a fraction of its tolerance"
+                ),
                 "output_scale": "std of the linear cost per training demo step",
                 "reg_tol": GP_REG_TOL,
                 "max_rounds": GP_MAX_ROUNDS,
@@ -525,8 +630,23 @@ def run(args: argparse.Namespace) -> tuple[dict[str, Any], str]:
         order += [m for m in args.models if m not in order]
         for model in order:
             gp = model == "gp"
+            noise, select_s = GP_NOISE, 0.0
+            selection: list[dict[str, Any]] = []
+            if gp:
+                start = time.perf_counter()
+                noise, selection = select_gp_noise(
+                    style, train.pairs(), scenario, dyn, args.gp_noise, args.cv_folds, args.quick
+                )
+                select_s = time.perf_counter() - start
+                logger.info("%s GP: s2 = %g chosen in %.0fs", style, noise, select_s)
             ioc = make_learner(
-                model, dyn, scenario, args.quick, warm_start=warm if gp else None, output_scale=warm_scale
+                model,
+                dyn,
+                scenario,
+                args.quick,
+                warm_start=warm if gp else None,
+                output_scale=warm_scale,
+                gp_noise=noise,
             )
             start = time.perf_counter()
             try:
@@ -566,6 +686,9 @@ def run(args: argparse.Namespace) -> tuple[dict[str, Any], str]:
                 entry["models"][model]["warm_start_fit_seconds"] = warm_s
                 entry["models"][model]["gp_output_scale"] = warm_scale
                 entry["models"][model]["gp_beta"] = res.gp.beta
+                entry["models"][model]["gp_input_noise"] = noise
+                entry["models"][model]["gp_input_noise_selection"] = selection
+                entry["models"][model]["gp_input_noise_selection_seconds"] = select_s
             logger.info("%s %s: %s (fit %.0fs, plan %.0fs)", style, model, stats[style][model], fit_s, plan_s)
         results["styles"][style] = entry
     table = report(results, stats, styles, list(args.models), out)
@@ -609,6 +732,16 @@ def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.Argu
     p.add_argument("--noise", type=float, default=0.03, help="demonstrators' action noise")
     p.add_argument("--scenario-seed", type=int, default=0, help="seed of the traffic")
     p.add_argument("--seed", type=int, default=0, help="seed of the starts")
+    p.add_argument(
+        "--gp-noise",
+        nargs="+",
+        type=float,
+        default=list(GP_NOISE_CANDIDATES),
+        metavar="S2",
+        help="candidate GP input noises, relative to each input's variance; several are chosen between by "
+        "cross-validation on the training demos",
+    )
+    p.add_argument("--cv-folds", type=int, default=GP_NOISE_FOLDS, help="folds of that cross-validation")
     p.add_argument("--no-gif", action="store_true", help="skip the GIFs")
     p.add_argument("--quick", action="store_true", help="smoke-test IOC settings (not for results)")
     p.add_argument(
@@ -631,10 +764,15 @@ def execute(args: argparse.Namespace) -> dict[str, Any]:
 
     :param args: parsed options (:func:`build_parser`).
     :return: the results (``results.json``).
-    :raises SystemExit: on a non-positive size, or ``--report-only`` without an earlier run's ``results.json``.
+    :raises SystemExit: on a non-positive size, a GP noise that is not positive and finite, several GP noises
+        without 2 folds, or ``--report-only`` without an earlier run's ``results.json``.
     """
     if min(args.n_train, args.n_holdout, args.horizon) < 1:
         raise SystemExit("--n-train, --n-holdout and --horizon must be positive")
+    if not all(np.isfinite(s2) and s2 > 0.0 for s2 in args.gp_noise):
+        raise SystemExit(f"--gp-noise values must be positive and finite, got {args.gp_noise}")
+    if len(args.gp_noise) > 1 and min(args.cv_folds, args.n_train) < 2:
+        raise SystemExit("choosing between several --gp-noise values needs --cv-folds and --n-train of at least 2")
     if args.report_only:
         table = report_only(args.out)
         results: dict[str, Any] = json.loads((args.out / "results.json").read_text())

@@ -14,7 +14,13 @@
 from sb3_gps.envs.driving.demos import DemoFileError, DrivingDemos, TrajectoryLike
 from sb3_gps.envs.driving.dynamics import DrivingDynamics
 from sb3_gps.envs.driving.env import DrivingEnv
-from sb3_gps.envs.driving.evaluation import PathStats, classify_style, path_stats, within_tolerance
+from sb3_gps.envs.driving.evaluation import (
+    PathStats,
+    classify_style,
+    path_stats,
+    tolerance_ratios,
+    within_tolerance,
+)
 from sb3_gps.envs.driving.features import (
     CarGaussians,
     HeadingSquared,
@@ -63,5 +69,6 @@ __all__ = [
     "path_stats",
     "plan_path",
     "sample_initial_states",
+    "tolerance_ratios",
     "within_tolerance",
 ]

@@ -93,24 +93,45 @@ def path_stats(paths: Sequence[tuple[Array, Array]], scenario: Scenario, dt: flo
     return PathStats(float(np.mean(speeds)) * MS_TO_KMH, round(behind_s * dt, 9), round(front_s * dt, 9), len(paths))
 
 
+# The issue's tolerances: speed within 5 %; each time within 25 % or 1.5 s, whichever is larger.
+SPEED_TOLERANCE = 0.05
+TIME_TOLERANCE = 0.25
+TIME_TOLERANCE_S = 1.5
+
+
+def tolerance_ratios(learned: PathStats, reference: PathStats) -> dict[str, float]:
+    """Each statistic's error as a fraction of its tolerance (the error is within tolerance where this is <= 1).
+
+    :param learned: statistics of the learned paths.
+    :param reference: statistics of the demonstrations they are compared with.
+    :return: ``{"speed", "time_behind", "time_front"}`` -> ``|learned - reference| / tolerance``.
+    """
+    speed_tol = SPEED_TOLERANCE * abs(reference.speed_kmh)
+    speed_err = abs(learned.speed_kmh - reference.speed_kmh)
+    # A zero reference speed has a zero tolerance: only an exact match is within it.
+    speed = speed_err / speed_tol if speed_tol > 0.0 else (0.0 if speed_err == 0.0 else float("inf"))
+
+    def time_ratio(a: float, b: float) -> float:
+        return abs(a - b) / max(TIME_TOLERANCE * abs(b), TIME_TOLERANCE_S)
+
+    return {
+        "speed": speed,
+        "time_behind": time_ratio(learned.time_behind, reference.time_behind),
+        "time_front": time_ratio(learned.time_front, reference.time_front),
+    }
+
+
 def within_tolerance(learned: PathStats, reference: PathStats) -> dict[str, bool]:
     """The issue's acceptance test per statistic.
 
-    Speed within 5 %; each time within 25 % or 1.5 s, whichever is larger (with a 1e-9 s slack for rounding).
+    Speed within 5 %; each time within 25 % or 1.5 s, whichever is larger (with a 1e-9 relative slack for the
+    rounding of step counts times ``dt``).
 
     :param learned: statistics of the learned paths.
     :param reference: statistics of the holdout demonstrations.
     :return: ``{"speed", "time_behind", "time_front"}`` -> passed.
     """
-
-    def time_ok(a: float, b: float) -> bool:
-        return abs(a - b) <= max(0.25 * abs(b), 1.5) + 1e-9
-
-    return {
-        "speed": abs(learned.speed_kmh - reference.speed_kmh) <= 0.05 * abs(reference.speed_kmh),
-        "time_behind": time_ok(learned.time_behind, reference.time_behind),
-        "time_front": time_ok(learned.time_front, reference.time_front),
-    }
+    return {k: r <= 1.0 + 1e-9 for k, r in tolerance_ratios(learned, reference).items()}
 
 
 def classify_style(stats: PathStats, references: Mapping[str, PathStats]) -> str:
