@@ -130,6 +130,10 @@ def main() -> None:
     p.add_argument("--initial-iterations", type=int, default=50)
     p.add_argument("--tol", type=float, default=1e-2, help="tol_rel_cost of each window's iLQG")
     p.add_argument("--final-linearization", action="store_true")
+    p.add_argument(
+        "--warm-start-mu", type=float, default=TeacherSettings.warm_start_mu,
+        help="TeacherSettings.warm_start_mu: mu of each replanned window's first backward pass",
+    )
     p.add_argument("--threads", type=int, default=1, help="MuJoCo simulation threads of the teacher")
     p.add_argument(
         "--cost", nargs="*", default=[], metavar="NAME=VALUE",
@@ -148,6 +152,7 @@ def main() -> None:
         initial_iterations=args.initial_iterations,
         ilqg_settings=ILQGSettings(tol_rel_cost=args.tol),
         final_linearization=args.final_linearization,
+        warm_start_mu=args.warm_start_mu,
         fd_fresh_steps=args.fd_fresh_steps,
     )
     teacher = ReplanningTeacher.for_env(args.env, settings, n_threads=args.threads, **overrides)
@@ -163,6 +168,7 @@ def main() -> None:
             "initial_iterations": settings.initial_iterations,
             "tol_rel_cost": args.tol,
             "final_linearization": settings.final_linearization,
+            "warm_start_mu": settings.warm_start_mu,
             "fd_fresh_steps": settings.fd_fresh_steps,
         },
         "cost": repr(teacher.cost),

@@ -69,6 +69,7 @@ def _lq_teacher(H: int = 12, r: int = 3, temperature: float = 0.5, dyn=None) -> 
         initial_iterations=5,
         temperature=temperature,
         ilqg_settings=ILQGSettings(mu_init=0.0, tol_rel_cost=1e-12),
+        warm_start_mu=0.0,  # exact Newton steps, so the labels equal the Riccati solution
     )
     return ReplanningTeacher(dyn, cost, settings), (A, B, Q, R, Qf)
 
@@ -275,11 +276,41 @@ def test_argument_errors():
         ({"temperature": 0.0}, "temperature"),
         ({"temperature": float("nan")}, "temperature"),
         ({"horizon": 5, "fd_fresh_steps": 6}, "fd_fresh_steps"),
+        ({"warm_start_mu": -1e-3}, "warm_start_mu"),
+        ({"warm_start_mu": float("inf")}, "warm_start_mu"),
     ],
 )
 def test_settings_validation(kwargs, match):
     with pytest.raises(ValueError, match=match):
         TeacherSettings(**kwargs)
+
+
+def test_replanned_windows_start_from_warm_start_mu_and_the_first_from_the_ilqg_settings():
+    A, B, Q, R, Qf = _system()
+    settings = TeacherSettings(
+        horizon=8,
+        replan_every=2,
+        iterations_per_replan=2,
+        initial_iterations=3,
+        ilqg_settings=ILQGSettings(mu_init=0.5, tol_rel_cost=0.0, tol_grad=0.0),
+        warm_start_mu=0.01,
+    )
+    teacher = ReplanningTeacher(LinearDynamics(A, B), QuadraticCost(Q, R, Qf=Qf), settings)
+    first_mus: list[float] = []
+    solve = teacher._ilqg.solve
+
+    def recording_solve(*args, **kwargs):
+        res = solve(*args, **kwargs)
+        first_mus.append(res.iterations[0].mu)
+        return res
+
+    teacher._ilqg.solve = recording_solve  # type: ignore[method-assign]
+    x = np.array([1.0, -0.5, 0.2, 0.3])
+    teacher.reset(x)
+    for t in range(5):
+        x = A @ x + B @ teacher.label(t, x).mean
+    # reset, then replans at t = 2 and 4; each records the regularization of its first backward pass.
+    assert first_mus == [0.5, 0.01, 0.01]
 
 
 def test_for_env_builds_a_mujoco_teacher_that_labels():

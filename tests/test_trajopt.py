@@ -209,6 +209,21 @@ def test_one_iteration_reaches_the_lq_optimum() -> None:
     np.testing.assert_allclose(again.U, res.U, atol=1e-10)
 
 
+def test_solve_mu_init_overrides_the_settings_for_one_solve() -> None:
+    dyn, cost, x0, U0 = random_lq_problem(1)
+    opt = ILQG(dyn, cost, mu_init=1.0)
+    # From mu = 0 the first step is the exact LQ optimum (as above); from the settings' mu = 1 it is not.
+    exact = opt.solve(x0, U0, max_iter=1, mu_init=0.0)
+    assert exact.iterations[0].mu == 0.0
+    assert exact.iterations[0].ratio == pytest.approx(1.0, abs=1e-6)
+    regularized = opt.solve(x0, U0, max_iter=1)
+    assert regularized.iterations[0].mu == 1.0
+    assert regularized.cost > exact.cost + 1e-6 * abs(exact.cost)
+    for bad in (-1.0, float("nan")):
+        with pytest.raises(ValueError, match="mu_init"):
+            opt.solve(x0, U0, max_iter=1, mu_init=bad)
+
+
 def test_soft_controller_covariance_is_temperature_times_inverse_quu() -> None:
     dyn, cost, x0, U0 = random_lq_problem(2, T=20)
     temperature = 0.37

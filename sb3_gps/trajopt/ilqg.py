@@ -557,6 +557,7 @@ class ILQG:
         extra_cost: Cost | None = None,
         max_iter: int = 100,
         compute_controller: bool = True,
+        mu_init: float | None = None,
     ) -> ILQGResult:
         """Optimize a trajectory from ``x0``, starting from the open-loop controls ``U_init``.
 
@@ -567,17 +568,23 @@ class ILQG:
         :param max_iter: iteration limit (default 100).
         :param compute_controller: build the soft-optimal controller (one more linearization and
             backward pass at the final trajectory); MPC switches this off.
+        :param mu_init: the first backward pass's regularization for this solve only; ``None`` (default)
+            means ``settings.mu_init``. A solve warm-started near its optimum (a replanned window) wants a
+            small one, so that its few iterations are not spent descending the regularization schedule.
         :return: the optimized trajectory, controller and statistics; never contains NaN.
-        :raises ValueError: on wrong shapes or if the initial trajectory is not finite.
+        :raises ValueError: on wrong shapes, a negative or non-finite ``mu_init``, or if the initial
+            trajectory is not finite.
         """
         t_start = time.perf_counter()
         s = self.settings
         cost: Cost = self.cost if extra_cost is None else _TotalCost(self.cost, extra_cost)
+        if mu_init is not None and not (math.isfinite(mu_init) and mu_init >= 0.0):
+            raise ValueError(f"mu_init must be finite and >= 0, got {mu_init}")
         x0_arr, X, U, J = self._initial_trajectory(x0, U_init, max_iter, cost)
         timing = ILQGTiming()
         costs = [J]
         stats: list[ILQGIteration] = []
-        mu, delta = s.mu_init, 1.0
+        mu, delta = (s.mu_init if mu_init is None else float(mu_init)), 1.0
         converged = False
         message = f"reached max_iter={max_iter}"
         expansion: tuple[Array, Array, CostDerivatives] | None = None  # at (X, U); None when stale

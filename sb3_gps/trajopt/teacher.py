@@ -135,6 +135,14 @@ class TeacherSettings:
     :param final_linearization: linearize once more at each replanning's final trajectory and take the
         gains and ``Q_uu`` from a backward pass there (``ILQG.solve(..., compute_controller=True)``); the
         default ``False`` uses the last iteration's backward pass, saving one linearization per replanning.
+    :param warm_start_mu: the regularization ``mu`` of the first backward pass of every replanned window
+        (default 1e-3; the first window, planned by :meth:`ReplanningTeacher.reset` from the initial guess,
+        starts at ``ilqg_settings.mu_init``). A replanned window starts from the previous plan, near its
+        optimum. From Tassa's ``mu = 1`` its first iterations only descend the regularization schedule
+        (1, 0.5, 0.125, 0.016, ...), and with a few iterations per replanning the window stays far from
+        converged. On Walker2d-v5 (seed 1004, k = 2, r = 2, sigma 0.05) the window cost then rose from about
+        20 to 1000-3000 before the walker fell; from 1e-3 it stayed at 3-50 (measured;
+        ``benchmarks/results/teacher/README.md``).
     :param fd_fresh_steps: ``None`` (default) linearizes every step of every window. An integer ``F``
         linearizes only the window's first ``F`` steps afresh and, for later steps, reuses the Jacobians last
         computed for the same global step by an earlier linearization (a window's new last steps, never
@@ -151,6 +159,7 @@ class TeacherSettings:
     temperature: float = 1.0
     ilqg_settings: ILQGSettings = field(default_factory=_window_ilqg_settings)
     final_linearization: bool = False
+    warm_start_mu: float = 1e-3
     fd_fresh_steps: int | None = None
 
     def __post_init__(self) -> None:
@@ -169,6 +178,9 @@ class TeacherSettings:
                 f"TeacherSettings.replan_every={self.replan_every} exceeds the horizon {self.horizon}: the plan "
                 "would run out before the next replanning"
             )
+        if not (math.isfinite(self.warm_start_mu) and self.warm_start_mu >= 0.0):
+            raise ValueError(f"TeacherSettings.warm_start_mu must be finite and >= 0, got {self.warm_start_mu}")
+        object.__setattr__(self, "warm_start_mu", float(self.warm_start_mu))
         if not (math.isfinite(self.temperature) and self.temperature > 0.0):
             raise ValueError(f"TeacherSettings.temperature must be finite and > 0, got {self.temperature}")
         if not isinstance(self.ilqg_settings, ILQGSettings):
@@ -483,10 +495,16 @@ class ReplanningTeacher:
 
     # ------------------------------------------------------------------ planning
     def _solve(
-        self, t: int, x: Array, U_guess: Array, iterations: int, penalty: GuidingPenalty | None
+        self,
+        t: int,
+        x: Array,
+        U_guess: Array,
+        iterations: int,
+        penalty: GuidingPenalty | None,
+        mu_init: float | None = None,
     ) -> ILQGResult | None:
-        """The iLQG solve of the window starting at step ``t``, or ``None`` if it could not even start
-        (non-finite warm start)."""
+        """The iLQG solve of the window starting at step ``t`` (from ``mu_init``, ``None`` for the iLQG
+        settings' own), or ``None`` if it could not even start (non-finite warm start)."""
         if self._cache is not None:
             self._cache.window_start = t
         try:
@@ -496,6 +514,7 @@ class ReplanningTeacher:
                 extra_cost=penalty,
                 max_iter=iterations,
                 compute_controller=self.settings.final_linearization,
+                mu_init=mu_init,
             )
         except (ValueError, np.linalg.LinAlgError) as err:
             logger.warning("ReplanningTeacher: window solve failed (%s)", err)
@@ -583,7 +602,7 @@ class ReplanningTeacher:
         old = self._require_plan()
         shift = min(t - old.start, self.settings.horizon)
         guess = np.concatenate([old.U[shift:], np.repeat(old.U[-1:], shift, axis=0)], axis=0)
-        res = self._solve(t, x, guess, self.settings.iterations_per_replan, penalty)
+        res = self._solve(t, x, guess, self.settings.iterations_per_replan, penalty, self.settings.warm_start_mu)
         self._record(res)
         self._timings.replans += 1
         plan = self._accept(res, t)
