@@ -140,9 +140,10 @@ class TeacherSettings:
         starts at ``ilqg_settings.mu_init``). A replanned window starts from the previous plan, near its
         optimum. From Tassa's ``mu = 1`` its first iterations only descend the regularization schedule
         (1, 0.5, 0.125, 0.016, ...), and with a few iterations per replanning the window stays far from
-        converged. On Walker2d-v5 (seed 1004, k = 2, r = 2, sigma 0.05) the window cost then rose from about
-        20 to 1000-3000 before the walker fell; from 1e-3 it stayed at 3-50 (measured;
-        ``benchmarks/results/teacher/README.md``).
+        converged. On Walker2d-v5 (seed 1004, k = 8, r = 4, sigma 0.05) the window cost then rose from about
+        20 to 1000-2500 before the walker fell at step 271; from 1e-3 its median was 10 and the walker stayed
+        up (measured, ``benchmarks/results/teacher/README.md``). It does not make the walker robust by itself:
+        other seeds still fall.
     :param fd_fresh_steps: ``None`` (default) linearizes every step of every window. An integer ``F``
         linearizes only the window's first ``F`` steps afresh and, for later steps, reuses the Jacobians last
         computed for the same global step by an earlier linearization (a window's new last steps, never
