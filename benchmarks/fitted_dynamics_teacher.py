@@ -367,7 +367,8 @@ def main() -> None:
     p.add_argument("--init-replan-every", type=int, default=4)
     p.add_argument("--init-tol", type=float, default=1e-3)
     p.add_argument("--init-std", type=float, default=0.05, help="initial controller std / half control range")
-    p.add_argument("--init-load", type=Path, default=None, help="load the initial controller (.npz)")
+    p.add_argument("--init-load", type=Path, default=None,
+                   help="load the initial controller (.npz); its covariance is replaced by --init-std's")
     p.add_argument("--init-save", type=Path, default=None, help="save the initial controller (.npz)")
     p.add_argument("--sample-marginals", action="store_true",
                    help="KL and expected cost at the samples' state distribution, not the model's propagated one")
@@ -390,7 +391,11 @@ def main() -> None:
     t0 = time.perf_counter()
     if args.init_load is not None:
         with np.load(args.init_load, allow_pickle=False) as f:
-            p_cur = LinearGaussianController.from_arrays({k: f[k] for k in f.files}, state_diff=dyn.state_diff)
+            arrays = {k: f[k] for k in f.files}
+        # The loaded trajectory and gains, with the covariance of ``--init-std``.
+        lo, hi = dyn.control_bounds
+        arrays["chol"] = np.broadcast_to(np.diag(args.init_std * 0.5 * (hi - lo)), arrays["chol"].shape).copy()
+        p_cur = LinearGaussianController.from_arrays(arrays, state_diff=dyn.state_diff)
     else:
         p_cur = teacher_initial_controller(dyn, cost, T, args.init_seed, args)
         if args.init_save is not None:
