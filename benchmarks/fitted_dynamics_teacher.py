@@ -28,8 +28,10 @@ controller's mean plus Gaussian exploration noise of std ``--sigma`` times half 
 stock ``env.step`` from held-out reset seeds 1000-1019 for ``--T`` steps (healthy steps, v_x, stock
 return).
 
-Run: ``OPENBLAS_NUM_THREADS=1 .venv/bin/python benchmarks/fitted_dynamics_teacher.py --env Walker2d-v5
---T 1000 --iterations 20 --out benchmarks/results/teacher/route2_walker2d.json``.
+Run (the measurement in ``benchmarks/results/teacher/README.md``): ``OPENBLAS_NUM_THREADS=1 .venv/bin/python
+benchmarks/fitted_dynamics_teacher.py --env Walker2d-v5 --sample-marginals --start-horizon 100 --extend-by 50
+--init-load benchmarks/results/teacher/route2/walker2d_init_teacher_k24_r4_seed0.npz --iterations 20 --out
+route2_walker2d.json`` (without ``--init-load`` the initial trajectory is planned first, about 7 minutes).
 """
 
 from __future__ import annotations
@@ -297,17 +299,8 @@ def teacher_initial_controller(dyn: Any, cost: Any, T: int, seed: int, args: arg
 
 
 def alive_mask(X: Array, health: Any, nq: int, nv: int) -> Array:
-    """``[..., T + 1]``: healthy at every step up to ``t`` (the env's own checks, run after each step)."""
-    ok = np.all(np.isfinite(X), axis=-1)
-    if health.z_range is not None and health.z_qpos_index is not None:
-        z = X[..., health.z_qpos_index]
-        ok &= (z > health.z_range[0]) & (z < health.z_range[1])
-    if health.angle_range is not None and health.angle_qpos_index is not None:
-        a = X[..., health.angle_qpos_index]
-        ok &= (a > health.angle_range[0]) & (a < health.angle_range[1])
-    if health.state_range is not None:
-        s = X[..., 2 : nq + nv]
-        ok &= np.all((s > health.state_range[0]) & (s < health.state_range[1]), axis=-1)
+    """``[..., T + 1]``: healthy at every step up to ``t`` (the env's own check, which runs after each step)."""
+    ok = health.healthy(X, nq, nv)
     ok[..., 0] = True
     return np.cumprod(ok, axis=-1).astype(bool)
 
@@ -357,8 +350,8 @@ def main() -> None:
     p.add_argument("--env", default="Walker2d-v5")
     p.add_argument("--T", type=int, default=1000)
     p.add_argument("--iterations", type=int, default=20)
-    p.add_argument("--samples", type=int, default=20, help="rollouts per iteration")
-    p.add_argument("--prior-strength", type=float, default=4.0, help="pseudo-samples of the FD prior")
+    p.add_argument("--samples", type=int, default=60, help="rollouts per iteration")
+    p.add_argument("--prior-strength", type=float, default=1.0, help="pseudo-samples of the FD prior")
     p.add_argument("--kl-step", type=float, default=0.05, help="initial KL bound per time step")
     p.add_argument("--sigma", type=float, default=0.05, help="evaluation noise std / half control range")
     p.add_argument("--fd-eps", type=float, default=1e-6)
@@ -372,8 +365,8 @@ def main() -> None:
     p.add_argument("--init-save", type=Path, default=None, help="save the initial controller (.npz)")
     p.add_argument("--sample-marginals", action="store_true",
                    help="KL and expected cost at the samples' state distribution, not the model's propagated one")
-    p.add_argument("--start-horizon", type=int, default=200, help="first training horizon")
-    p.add_argument("--extend-by", type=int, default=100, help="horizon growth once the samples hold it")
+    p.add_argument("--start-horizon", type=int, default=100, help="first training horizon")
+    p.add_argument("--extend-by", type=int, default=50, help="horizon growth once the samples hold it")
     p.add_argument("--extend-at", type=float, default=0.9, help="healthy fraction of samples that extends it")
     p.add_argument("--eval-seeds", type=int, default=20, help="held-out seeds 1000, 1001, ...")
     p.add_argument("--seed", type=int, default=0, help="seed of the training resets and sample noise")

@@ -99,17 +99,7 @@ def main() -> None:
         np.savez(args.save, **q.to_arrays())
 
     def healthy_steps(X: np.ndarray) -> np.ndarray:
-        ok = np.all(np.isfinite(X), axis=-1)
-        if health.z_range is not None and health.z_qpos_index is not None:
-            z = X[..., health.z_qpos_index]
-            ok &= (z > health.z_range[0]) & (z < health.z_range[1])
-        if health.angle_range is not None and health.angle_qpos_index is not None:
-            a = X[..., health.angle_qpos_index]
-            ok &= (a > health.angle_range[0]) & (a < health.angle_range[1])
-        if health.state_range is not None:
-            s = X[..., 2 : dyn.nq + dyn.nv]
-            ok &= np.all((s > health.state_range[0]) & (s < health.state_range[1]), axis=-1)
-        ok = ok[..., 1:]  # the health check runs after each step
+        ok = health.healthy(X, dyn.nq, dyn.nv)[..., 1:]  # the health check runs after each step
         return np.where(ok.all(axis=-1), T, np.argmin(ok, axis=-1))
 
     # Free-set gains at the nominal (see the module docstring): the backward pass of a nominal held fixed.

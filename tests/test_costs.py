@@ -556,6 +556,33 @@ def test_gym_health_ranges_match_env_source() -> None:
     env.close()
 
 
+@pytest.mark.parametrize("env_id", ["Hopper-v5", "Walker2d-v5", "Humanoid-v5", "Swimmer-v5"])
+def test_health_ranges_healthy_agrees_with_the_envs_own_is_healthy(env_id: str) -> None:
+    env = gymnasium.make(env_id)
+    base = env.unwrapped
+    env.reset(seed=0)
+    nq, nv = base.model.nq, base.model.nv
+    health = gym_health_ranges(env)
+    rng = np.random.default_rng(0)
+    x0 = np.concatenate([base.data.qpos, base.data.qvel])
+    # Perturbations on the scale of every check's range, so that both verdicts occur often.
+    X = x0 + rng.normal(scale=0.3, size=(400, nq + nv)) * rng.integers(0, 2, size=(400, nq + nv))
+    X[::50, 3] = np.nan  # a checked entry on Hopper (state_vector()[2:]), an unchecked one on the others
+    X = np.concatenate([X, np.zeros((400, base.model.na))], axis=1)
+    expected = []
+    for x in X:
+        base.set_state(x[:nq], x[nq : nq + nv])
+        expected.append(bool(getattr(base, "is_healthy", True)))
+    got = health.healthy(X.reshape(20, 20, -1), nq, nv)
+    assert got.shape == (20, 20)
+    np.testing.assert_array_equal(got.ravel(), expected)
+    if env_id != "Swimmer-v5":
+        assert 0 < sum(expected) < len(expected)
+    with pytest.raises(ValueError, match="nq \\+ nv"):
+        health.healthy(np.zeros(nq), nq, nv)
+    env.close()
+
+
 @pytest.mark.parametrize("env_id", ["Hopper-v5", "Walker2d-v5", "Humanoid-v5"])
 def test_defaults_make_health_bounds_worse_than_standing_still(env_id: str) -> None:
     """Reaching the env's health bound at the target speed costs more than standing still upright.

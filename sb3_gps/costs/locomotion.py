@@ -87,6 +87,35 @@ class HealthRanges(NamedTuple):
     z_qpos_index: int | None
     angle_qpos_index: int | None
 
+    def healthy(self, X: ArrayLike, nq: int, nv: int) -> NDArray[np.bool_]:
+        """The env's own health check, vectorized over states.
+
+        The comparisons are strict, as in the gymnasium source, so a NaN in an entry the env checks fails the
+        check, and one in an entry it does not check passes, as it does in the env.
+
+        :param X: states ``[..., nx]`` laid out as ``[qpos, qvel, act]``
+            (:class:`~sb3_gps.dynamics.mujoco.MujocoDynamics`' representation).
+        :param nq: number of ``qpos`` entries.
+        :param nv: number of ``qvel`` entries.
+        :return: ``[...]``: whether each state passes the check.
+        :raises ValueError: if ``X`` has fewer than ``nq + nv`` entries in its last axis.
+        """
+        Xa = np.asarray(X, dtype=np.float64)
+        if Xa.ndim < 1 or Xa.shape[-1] < nq + nv:
+            raise ValueError(f"states need at least nq + nv = {nq + nv} entries, got shape {Xa.shape}")
+        with np.errstate(invalid="ignore"):
+            ok = np.ones(Xa.shape[:-1], dtype=bool)
+            if self.z_range is not None and self.z_qpos_index is not None:
+                z = Xa[..., self.z_qpos_index]
+                ok &= (z > self.z_range[0]) & (z < self.z_range[1])
+            if self.angle_range is not None and self.angle_qpos_index is not None:
+                a = Xa[..., self.angle_qpos_index]
+                ok &= (a > self.angle_range[0]) & (a < self.angle_range[1])
+            if self.state_range is not None:
+                s = Xa[..., 2 : nq + nv]
+                ok &= np.all((s > self.state_range[0]) & (s < self.state_range[1]), axis=-1)
+        return np.asarray(ok, dtype=bool)
+
 
 def qpos_tangent_indices(model: mujoco.MjModel) -> NDArray[np.int64]:
     """For every ``qpos`` entry, the tangent (dof) index it moves linearly, or ``-1`` for quaternion entries.
