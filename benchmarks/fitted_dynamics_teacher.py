@@ -189,7 +189,7 @@ def kl_step(
         if sample_marginals:
             mu, S = np.zeros(ndx), model.state_cov[t]
         du_mean = bp.k[t] + bp.K[t] @ mu
-        d = bp.k[t] + r[t] - 0.0  # new mean minus old mean at dx = 0: (U_bar + k) - c
+        d = bp.k[t] + r[t]  # new mean minus old mean at dx = 0: (U_bar + k) - c
         D = bp.K[t] - K_old[t]
         e = d + D @ mu
         kl += 0.5 * (
@@ -215,13 +215,16 @@ def kl_step(
 
 
 def kl_bounded_update(
-    model: FittedModel, cost: Any, p_old: Any, dyn: Any, kl_target: float, sample_marginals: bool
+    model: FittedModel, cost_d: Any, old_terms: tuple[Array, Array, Array], p_old: Any, dyn: Any,
+    kl_target: float, sample_marginals: bool
 ) -> tuple[Any, dict[str, float]]:
-    """The controller minimizing the fitted model's expected cost within ``KL <= kl_target`` of ``p_old``."""
+    """The controller minimizing the fitted model's expected cost within ``KL <= kl_target`` of ``p_old``.
+
+    ``cost_d`` is the cost expanded at the model's mean trajectory, ``old_terms`` :func:`old_controller_terms`.
+    """
     from sb3_gps.trajopt.controller import LinearGaussianController
 
-    cost_d = cost.evaluate(model.X_bar, model.U_bar)
-    c_old, K_old, P_old = old_controller_terms(p_old, model, dyn)
+    c_old, K_old, P_old = old_terms
     lo, hi = np.log(1e-6), np.log(1e8)
     best = None
     for _ in range(30):
@@ -429,7 +432,9 @@ def main() -> None:
         c_old, K_old, P_old = old_controller_terms(p_head, model, dyn)
         at_old = kl_step(1e12, model, cost_d, c_old, K_old, P_old, args.sample_marginals)
         pred_old = at_old[3] if at_old is not None else float("nan")
-        p_new_head, info = kl_bounded_update(model, cost, p_head, dyn, kl_per_step * horizon, args.sample_marginals)
+        p_new_head, info = kl_bounded_update(
+            model, cost_d, (c_old, K_old, P_old), p_head, dyn, kl_per_step * horizon, args.sample_marginals
+        )
         lqr_s = time.perf_counter() - t_lqr
         t_ev = time.perf_counter()
         ev_cur = evaluate(args.env, p_cur, T, args.sigma, seeds)
