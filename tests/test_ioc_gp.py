@@ -12,7 +12,7 @@ import pytest
 from sb3_gps.costs import Cost
 from sb3_gps.dynamics.analytic import LinearDynamics, PendulumDynamics
 from sb3_gps.ioc.features import ActionSquared, BaseFeature, FeatureDerivatives, LinearState, QuadraticSetpoint, RBFGrid
-from sb3_gps.ioc.gp import GPCost, GPLikelihood
+from sb3_gps.ioc.gp import GPCost, GPLikelihood, select_inducing
 from sb3_gps.ioc.likelihood import log_likelihood
 from sb3_gps.ioc.linear import LinearFeatureCost
 from sb3_gps.ioc.local_ioc import DummyRegularizer, LocalIOC
@@ -24,7 +24,9 @@ EPS = 1e-5
 NOISE, NOISE_RELATIVE = 0.05, 1.0
 
 
-def random_gp_problem(seed: int = 0, output_scale: float = 1.0, relative_noise: bool = False):
+def random_gp_problem(
+    seed: int = 0, output_scale: float = 1.0, relative_noise: bool = False, inducing_selection: str = "even"
+):
     rng = np.random.default_rng(seed)
     dyn = PendulumDynamics(max_torque=None)
     demos = []
@@ -42,6 +44,7 @@ def random_gp_problem(seed: int = 0, output_scale: float = 1.0, relative_noise: 
         noise=NOISE_RELATIVE if relative_noise else NOISE,
         output_scale=output_scale,
         relative_noise=relative_noise,
+        inducing_selection=inducing_selection,
     )
     z = lik.initial_point([1.0, 0.5, 2.0])
     n = lik.inducing.shape[0]
@@ -113,12 +116,21 @@ def test_objective_is_ioc_likelihood_plus_gp_prior(output_scale: float, relative
 
 
 @pytest.mark.parametrize(
-    ("seed", "output_scale", "relative_noise"),
-    [(0, 1.0, False), (1, 1.0, False), (1, 0.2, False), (0, 3.0, True), (2, 1.0, True)],
+    ("seed", "output_scale", "relative_noise", "inducing_selection"),
+    [
+        (0, 1.0, False, "even"),
+        (1, 1.0, False, "even"),
+        (1, 0.2, False, "even"),
+        (0, 3.0, True, "even"),
+        (2, 1.0, True, "even"),
+        (2, 1.0, True, "farthest"),
+    ],
 )
-def test_objective_gradient_matches_finite_differences(seed: int, output_scale: float, relative_noise: bool) -> None:
+def test_objective_gradient_matches_finite_differences(
+    seed: int, output_scale: float, relative_noise: bool, inducing_selection: str
+) -> None:
     # Every parameter: GP outputs y, log lambda, log beta and the linear weights (regularizer included).
-    _, _, _, _, lik, z = random_gp_problem(seed, output_scale, relative_noise)
+    _, _, _, _, lik, z = random_gp_problem(seed, output_scale, relative_noise, inducing_selection)
     value, grad = lik.value_and_grad(z)
     assert grad is not None and value == pytest.approx(lik.value(z), rel=1e-13)
     fd = np.empty_like(z)
@@ -245,6 +257,50 @@ def test_gp_learns_a_cost_the_features_cannot_express_linearly() -> None:
     assert loss_gp < 1.0 < 20.0 < loss_lin
 
 
+def _greedy_farthest_reference(P: np.ndarray, count: int) -> list[int]:
+    """Farthest-point sampling written out with a full distance matrix (the independent computation)."""
+    std = P.std(axis=0)
+    Z = (P - P.mean(axis=0)) / np.where(std > 1e-12, std, 1.0)
+    D = np.sqrt(((Z[:, None, :] - Z[None, :, :]) ** 2).sum(-1))
+    chosen = [int(np.argmin(np.linalg.norm(Z, axis=1)))]
+    while len(chosen) < count:
+        chosen.append(int(np.argmax(D[:, chosen].min(axis=1))))
+    return sorted(chosen)
+
+
+def test_select_inducing_even_and_farthest() -> None:
+    rng = np.random.default_rng(0)
+    # 2000 steps of "free driving" near the origin and 4 rare excursions: evenly in time, 10 points land
+    # on at most one of the rare steps; farthest-point sampling takes all 4, plus 6 spread over the bulk.
+    P = rng.normal(scale=0.1, size=(2004, 3))
+    rare = np.array([3, 700, 1501, 1999])
+    P[rare] = [[5.0, 0.0, 0.0], [0.0, -5.0, 0.0], [0.0, 0.0, 5.0], [4.0, 4.0, -4.0]]
+    even = select_inducing(P, 10, "even")
+    np.testing.assert_array_equal(even, np.unique(np.round(np.linspace(0, 2003, 10)).astype(int)))
+    assert np.isin(rare, even).sum() <= 1
+    farthest = select_inducing(P, 10, "farthest")
+    assert farthest.size == 10 and np.all(np.isin(rare, farthest))
+    np.testing.assert_array_equal(farthest, _greedy_farthest_reference(P, 10))
+    # Inputs of very different scales are standardized first (the squared heading's variance is ~1e-6).
+    Q = rng.normal(size=(300, 2)) * [1e-3, 1e3]
+    np.testing.assert_array_equal(select_inducing(Q, 12, "farthest"), _greedy_farthest_reference(Q, 12))
+    # At most as many as there are distinct steps; every step when the count exceeds them.
+    np.testing.assert_array_equal(select_inducing(P[:5], 8, "farthest"), np.arange(5))
+    assert select_inducing(np.zeros((6, 2)), 4, "farthest").size == 1
+    # GPLikelihood's inducing points are the selected demo steps' GP inputs.
+    *_, lik, _ = random_gp_problem(0, inducing_selection="farthest")
+    *_, lik_even, _ = random_gp_problem(0)
+    assert lik.inducing.shape == lik_even.inducing.shape == (10, 3)
+    assert not np.allclose(lik.inducing, lik_even.inducing)
+    for bad, match in (("nearest", "unknown inducing_selection"),):
+        with pytest.raises(ValueError, match=match):
+            select_inducing(P, 10, bad)
+    with pytest.raises(ValueError, match="positive count"):
+        select_inducing(P, 0, "farthest")
+    with pytest.raises(ValueError, match="finite points"):
+        select_inducing(np.full((3, 2), np.nan), 2, "even")
+
+
 def test_gp_configuration_errors() -> None:
     with pytest.raises(ValueError, match="init_weights must be 1"):
         LocalIOC(
@@ -254,6 +310,8 @@ def test_gp_configuration_errors() -> None:
         LocalIOC(NAV, [LinearState([0, 1])], cost_model="gp", max_inducing=0)
     with pytest.raises(ValueError, match="gp_output_scale"):
         LocalIOC(NAV, [LinearState([0, 1])], cost_model="gp", gp_output_scale=0.0)
+    with pytest.raises(ValueError, match="unknown gp_inducing_selection 'random'"):
+        LocalIOC(NAV, [LinearState([0, 1])], cost_model="gp", gp_inducing_selection="random")
     with pytest.raises(ValueError, match="output_scale"):
         GPLikelihood(NAV, [LinearState([0, 1])], [DummyRegularizer()], list(nav_demos(0, 10)), output_scale=np.nan)
     with pytest.raises(ValueError, match="at least one GP feature"):

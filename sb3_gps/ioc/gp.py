@@ -10,8 +10,8 @@ distinct points, so also between a step and any inducing point)::
 
     k(f^i, f^j) = beta exp(-1/2 sum_k lambda_k [(f^i_k - f^j_k)^2 + 1_{i != j} s2]).
 
-The inducing points are the feature vectors along the demos (evenly subsampled to at most
-``max_inducing``), and ``y`` (the GP outputs there), ``lambda``, ``beta`` and ``w`` (which includes the
+The inducing points are feature vectors of demo steps (at most ``max_inducing``, evenly spaced in time or
+spread over the inputs by farthest-point sampling: :func:`select_inducing`), and ``y`` (the GP outputs there), ``lambda``, ``beta`` and ``w`` (which includes the
 dummy regularizer of §4.4, driven to zero by the augmented Lagrangian) are learned jointly by maximizing
 the local IOC log-likelihood (eq. 4.4) plus the GP log-prior::
 
@@ -38,7 +38,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
-from numpy.typing import ArrayLike
+from numpy.typing import ArrayLike, NDArray
 from scipy.linalg import cho_factor, cho_solve
 
 from sb3_gps.costs.base import Array, BaseCost, CostDerivatives, check_trajectory
@@ -101,6 +101,47 @@ def _feature_space_derivatives(kalpha: Array, diff: Array, lam: Array) -> tuple[
     g = -(kalpha[..., None, :] @ D)[..., 0, :]
     H = np.swapaxes(D * kalpha[..., None], -1, -2) @ D - np.sum(kalpha, axis=-1)[..., None, None] * np.diag(lam)
     return g, H
+
+
+INDUCING_SELECTIONS = ("even", "farthest")
+"""The ways :func:`select_inducing` chooses inducing points among the demo steps."""
+
+
+def select_inducing(points: ArrayLike, count: int, selection: str = "even") -> NDArray[np.intp]:
+    """Indices of at most ``count`` inducing points among the demo steps' GP inputs (thesis §4.5: points on the paths).
+
+    ``"even"`` takes every ``len / count``-th step in order. On a task where the informative states are rare
+    (the few steps next to another car, among many of free driving), that leaves them almost without inducing
+    points. ``"farthest"`` is greedy farthest-point sampling in the inputs standardized per dimension: it starts
+    at the step nearest the inputs' mean and repeatedly adds the step farthest from every point chosen so far,
+    so the points cover the region the demos visit whatever fraction of the time they spend in each part.
+
+    :param points: GP inputs of all demo steps ``[N, m]``.
+    :param count: at most this many (positive).
+    :param selection: one of :data:`INDUCING_SELECTIONS`.
+    :return: sorted, distinct indices into ``points``.
+    :raises ValueError: on an unknown selection, a non-positive count, or non-finite points.
+    """
+    P = np.asarray(points, dtype=np.float64)
+    if selection not in INDUCING_SELECTIONS:
+        raise ValueError(f"unknown inducing_selection {selection!r}; available: {', '.join(INDUCING_SELECTIONS)}")
+    if count < 1 or P.ndim != 2 or P.shape[0] < 1 or not np.all(np.isfinite(P)):
+        raise ValueError(f"need a positive count and finite points [N >= 1, m], got {count} and shape {P.shape}")
+    N = P.shape[0]
+    if selection == "even" or count >= N:
+        return np.unique(np.round(np.linspace(0, N - 1, min(count, N))).astype(np.intp))
+    std = P.std(axis=0)
+    Z = (P - P.mean(axis=0)) / np.where(std > 1e-12, std, 1.0)
+    chosen = [int(np.argmin(np.einsum("ij,ij->i", Z, Z)))]
+    nearest = np.einsum("ij,ij->i", Z - Z[chosen[0]], Z - Z[chosen[0]])
+    for _ in range(count - 1):
+        k = int(np.argmax(nearest))
+        if nearest[k] <= 0.0:  # every remaining step duplicates a chosen one
+            break
+        chosen.append(k)
+        d = Z - Z[k]
+        nearest = np.minimum(nearest, np.einsum("ij,ij->i", d, d))
+    return np.array(sorted(chosen), dtype=np.intp)
 
 
 # ---------------------------------------------------------------------------------------------- the cost
@@ -292,7 +333,8 @@ class GPLikelihood:
     :param gp_features: feature blocks whose stacked values are the GP inputs.
     :param linear_features: linearly weighted feature blocks (at least one: the regularizer).
     :param demos: ``(X[T + 1, nx], U[T, nu])`` pairs.
-    :param max_inducing: at most this many inducing points, evenly subsampled from all demo steps.
+    :param max_inducing: at most this many inducing points, chosen among all demo steps by
+        ``inducing_selection``.
     :param noise: kernel input noise ``s2``, in squared feature units (default 0.1, for features of order 1;
         much smaller values let the GP put sharp curvature exactly at the demo states and overfit).
     :param output_scale: prior scale ``sigma_y`` of the GP outputs, in cost units (positive; default 1).
@@ -302,6 +344,9 @@ class GPLikelihood:
         input that barely varies (``var_k`` ~ 1e-6, e.g. a squared heading) gets a ``lambda_k`` so large that
         ``exp(-1/2 s2 sum_k lambda_k)`` underflows: every covariance between distinct points is 0 and the GP
         term vanishes.
+    :param inducing_selection: how the inducing points are chosen among the demo steps
+        (:func:`select_inducing`): ``"even"`` (default) evenly in time, ``"farthest"`` by farthest-point sampling
+        in the standardized GP inputs.
     :raises ValueError: on bad demos, features, or constants.
     """
 
@@ -315,6 +360,7 @@ class GPLikelihood:
         noise: float = 0.1,
         output_scale: float = 1.0,
         relative_noise: bool = False,
+        inducing_selection: str = "even",
     ) -> None:
         gp_feats, lin_feats = list(gp_features), list(linear_features)
         if not gp_feats or not lin_feats:
@@ -342,8 +388,7 @@ class GPLikelihood:
                 )
             )
         points = np.concatenate([gb.f.reshape(-1, gb.f.shape[-1]) for gb in self._batches])
-        idx = np.unique(np.round(np.linspace(0, points.shape[0] - 1, min(max_inducing, points.shape[0]))).astype(int))
-        self._F = points[idx]
+        self._F = points[select_inducing(points, max_inducing, inducing_selection)]
         self._n, self._m = self._F.shape
         self._noise: float | Array = float(noise)
         if relative_noise:

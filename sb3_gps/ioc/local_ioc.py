@@ -37,7 +37,7 @@ from scipy.optimize import minimize
 from sb3_gps.costs.base import Array, check_trajectory
 from sb3_gps.dynamics.base import Dynamics
 from sb3_gps.ioc.features import BaseFeature, Feature, FeatureDerivatives, feature_labels
-from sb3_gps.ioc.gp import GPCost, GPLikelihood, GPParams
+from sb3_gps.ioc.gp import INDUCING_SELECTIONS, GPCost, GPLikelihood, GPParams
 from sb3_gps.ioc.likelihood import validate_demos
 from sb3_gps.ioc.linear import LinearFeatureCost, LinearLikelihood
 
@@ -221,8 +221,11 @@ class LocalIOC:
         (default 20).
     :param gtol: L-BFGS-B projected-gradient tolerance on the per-step objective (default 1e-9).
     :param ftol: L-BFGS-B relative objective tolerance (default 1e-12).
-    :param max_inducing: ``"gp"`` only: at most this many inducing points, evenly subsampled from the demo
-        steps (default 200; each objective evaluation costs ``O(max_inducing^3)``).
+    :param max_inducing: ``"gp"`` only: at most this many inducing points among the demo steps (default 200;
+        each objective evaluation costs ``O(max_inducing^3)``).
+    :param gp_inducing_selection: ``"gp"`` only: how they are chosen, ``"even"`` (evenly in time, the default)
+        or ``"farthest"`` (farthest-point sampling in the standardized GP inputs, for demos that spend little
+        of their time in the states that matter); :func:`~sb3_gps.ioc.gp.select_inducing`.
     :param gp_noise: ``"gp"`` only: the kernel's input noise ``s2`` in squared feature units (default 0.1,
         for features of order 1).
     :param gp_output_scale: ``"gp"`` only: the prior scale ``sigma_y`` of the GP outputs in cost units
@@ -262,6 +265,7 @@ class LocalIOC:
         gp_output_scale: float = 1.0,
         gp_relative_noise: bool = False,
         gp_fixed_linear: bool = False,
+        gp_inducing_selection: str = "even",
     ) -> None:
         if cost_model not in ("linear", "gp"):
             raise ValueError(f"unknown cost_model {cost_model!r}; available: 'linear', 'gp'")
@@ -284,6 +288,10 @@ class LocalIOC:
             raise ValueError(f"need max_inducing >= 1 and a finite gp_noise >= 0, got {max_inducing}, {gp_noise}")
         if not (math.isfinite(gp_output_scale) and gp_output_scale > 0.0):
             raise ValueError(f"gp_output_scale must be a finite positive number, got {gp_output_scale}")
+        if gp_inducing_selection not in INDUCING_SELECTIONS:
+            raise ValueError(
+                f"unknown gp_inducing_selection {gp_inducing_selection!r}; available: {', '.join(INDUCING_SELECTIONS)}"
+            )
         self.dynamics = dynamics
         self.features = tuple(feats)
         self.linear_features = tuple(lin_feats)
@@ -315,6 +323,7 @@ class LocalIOC:
         self.gp_output_scale = float(gp_output_scale)
         self.gp_relative_noise = bool(gp_relative_noise)
         self.gp_fixed_linear = bool(gp_fixed_linear)
+        self.gp_inducing_selection = gp_inducing_selection
         self.result_: IOCResult | None = None
 
     # ------------------------------------------------------------------ pieces
@@ -484,6 +493,7 @@ class LocalIOC:
             noise=self.gp_noise,
             output_scale=self.gp_output_scale,
             relative_noise=self.gp_relative_noise,
+            inducing_selection=self.gp_inducing_selection,
         )
         z0 = lik.initial_point(np.append(self.init_weights, 0.0))
         # The linear weights are the last entries of z but the regularizer's.
