@@ -11,9 +11,10 @@ distinct points, so also between a step and any inducing point)::
     k(f^i, f^j) = beta exp(-1/2 sum_k lambda_k [(f^i_k - f^j_k)^2 + 1_{i != j} s2]).
 
 The inducing points are feature vectors of demo steps (at most ``max_inducing``, evenly spaced in time or
-spread over the inputs by farthest-point sampling: :func:`select_inducing`), and ``y`` (the GP outputs there), ``lambda``, ``beta`` and ``w`` (which includes the
-dummy regularizer of §4.4, driven to zero by the augmented Lagrangian) are learned jointly by maximizing
-the local IOC log-likelihood (eq. 4.4) plus the GP log-prior::
+spread over the inputs by farthest-point sampling: :func:`select_inducing`), and ``y`` (the GP outputs
+there), ``lambda``, ``beta`` and ``w`` (which includes the dummy regularizer of §4.4, driven to zero by the
+augmented Lagrangian) are learned jointly by maximizing the local IOC log-likelihood (eq. 4.4) plus the GP
+log-prior::
 
     log p(y, lambda, beta | F) = -1/2 y^T K^{-1} y / sigma_y^2 - 1/2 log|K| - 1/2 tr(K^{-2}) - sum_k log(lambda_k + 1).
 
