@@ -292,9 +292,8 @@ def test_select_inducing_even_and_farthest() -> None:
     *_, lik_even, _ = random_gp_problem(0)
     assert lik.inducing.shape == lik_even.inducing.shape == (10, 3)
     assert not np.allclose(lik.inducing, lik_even.inducing)
-    for bad, match in (("nearest", "unknown inducing_selection"),):
-        with pytest.raises(ValueError, match=match):
-            select_inducing(P, 10, bad)
+    with pytest.raises(ValueError, match="unknown inducing_selection"):
+        select_inducing(P, 10, "nearest")
     with pytest.raises(ValueError, match="positive count"):
         select_inducing(P, 0, "farthest")
     with pytest.raises(ValueError, match="finite points"):
