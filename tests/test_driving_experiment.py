@@ -18,6 +18,7 @@ import sys
 from collections.abc import Callable
 from pathlib import Path
 from types import ModuleType
+from typing import Any
 
 import pytest
 
@@ -74,6 +75,8 @@ def test_cli_subcommand_writes_its_outputs(quick_run: Path) -> None:
     results = json.loads((out / "results.json").read_text())
     assert set(results["styles"]) == set(STYLES)
     assert results["settings"]["n_train"] == 2 and results["settings"]["horizon_steps"] == 20
+    gp_settings = results["settings"]["gp"]
+    assert gp_settings["inducing_selection"] == "even" and gp_settings["input_noise_selection_base"] == "fold"
     for entry in results["styles"].values():
         model = entry["models"]["linear"]
         assert "error" not in entry["models"]["gp"]
@@ -181,3 +184,38 @@ def test_bad_gp_noise_options_are_rejected_before_anything_is_written(tmp_path: 
     with pytest.raises(SystemExit, match="needs --cv-folds and --n-train of at least 2"):
         _via_cli(["--gp-noise", "1", "3", "--cv-folds", "1", "--out", str(tmp_path)])
     assert not any(tmp_path.iterdir())
+
+
+@pytest.mark.slow
+@pytest.mark.parametrize("with_base", [True, False], ids=["training-base", "fold-bases"])
+def test_cross_validation_fits_the_folds_gps_on_the_base_it_is_given(
+    with_base: bool, tmp_path: Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    import numpy as np
+
+    scenario, dyn = ioc_driving.Scenario.from_seed(0), ioc_driving.DrivingDynamics()
+    x0s = ioc_driving.sample_initial_states(scenario, np.random.default_rng(0), 4)
+    pairs = ioc_driving.get_demos("tailgater", scenario, x0s, 20, 0, tmp_path / "demos.npz", 0.03).pairs()
+    features = [*ioc_driving.driving_state_features(scenario), *ioc_driving.driving_action_features()]
+    n_linear = sum(f.size for f in features)
+    base = ioc_driving.LinearBase(np.linspace(1.0, 2.0, n_linear), 7.0) if with_base else None
+    made: list[dict[str, Any]] = []
+    real = ioc_driving.make_learner
+
+    def recording(model: str, *args: object, **kwargs: object) -> ioc_driving.LocalIOC:
+        made.append({"model": model, **kwargs})
+        return real(model, *args, **kwargs)  # type: ignore[arg-type]
+
+    monkeypatch.setattr(ioc_driving, "make_learner", recording)
+    s2, records = ioc_driving.select_gp_noise(
+        "tailgater", pairs, scenario, dyn, [0.3, 10.0], 2, quick=True, base=base, inducing_selection="farthest"
+    )
+    linear = [m for m in made if m["model"] == "linear"]
+    gps = [m for m in made if m["model"] == "gp"]
+    assert len(linear) == (0 if with_base else 2)  # one refit per fold without a base
+    assert len(gps) == 4 and all(m["inducing_selection"] == "farthest" for m in gps)
+    if base is not None:
+        assert all(np.array_equal(m["warm_start"], base.weights) and m["output_scale"] == 7.0 for m in gps)
+    else:  # each fold's GP sits on that fold's linear fit, not on a common base
+        assert not np.array_equal(gps[0]["warm_start"], gps[2]["warm_start"])
+    assert s2 in (0.3, 10.0) and [r["input_noise"] for r in records] == [0.3, 10.0]

@@ -41,6 +41,7 @@ import sys
 import tempfile
 import time
 from collections.abc import Callable, Sequence
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
@@ -68,6 +69,7 @@ from sb3_gps.envs.driving import (
     within_tolerance,
 )
 from sb3_gps.ioc import IOCOptimizationError, LocalIOC
+from sb3_gps.ioc.gp import INDUCING_SELECTIONS
 
 logger = logging.getLogger(__name__)
 
@@ -97,6 +99,14 @@ GP_REG_INIT_WARM = 1e-3
 GP_NOISE = 1.0
 GP_NOISE_CANDIDATES = (0.3, 1.0, 3.0, 10.0)
 GP_NOISE_FOLDS = 2
+# Which linear base the folds' GPs are fitted on: "fold" (the default, which made the committed results), a
+# linear IOC refitted to each fold's demos, or "training", the linear IOC of all the training demos (the base
+# the final GP has). With "fold", one of the two aggressive 8-demo linear fits alone sent its validation paths
+# in front of cars for 24.7 s at 144 km/h (the 16-demo fit: 6.9 s at 156 km/h from the training starts), so
+# every candidate was scored on a base unlike the final one (sensitivity/cv_linear.log). "training" removes
+# that, but with farthest-point inducing points it chose s2 = 3 for aggressive, whose paths drive at
+# 134.9 km/h on the holdout starts (sensitivity/cv_training_base_farthest_seed0.log).
+CV_BASES = ("fold", "training")
 # The regularizer tolerance relative to the learned cost's scale, and the round limit: from the warm start
 # w_r is small from the first round on, and each round costs minutes.
 GP_REG_TOL = 1e-4
@@ -145,6 +155,7 @@ def make_learner(
     warm_start: Array | None = None,
     output_scale: float = 1.0,
     gp_noise: float = GP_NOISE,
+    inducing_selection: str = "even",
 ) -> LocalIOC:
     """The local IOC learner of one cost model.
 
@@ -165,6 +176,8 @@ def make_learner(
         :func:`per_step_cost_scale` of the linear cost (its weights are in the hundreds; the thesis' prior,
         scale 1, would hold the GP term to a fraction of a percent of it).
     :param gp_noise: ``"gp"`` only: the kernel's input noise ``s2`` in units of each input's variance.
+    :param inducing_selection: ``"gp"`` only: how the inducing points are chosen among the demo steps
+        (:data:`~sb3_gps.ioc.gp.INDUCING_SELECTIONS`).
     :return: the learner.
     :raises ValueError: on an unknown model.
     """
@@ -205,6 +218,7 @@ def make_learner(
         gp_output_scale=output_scale,
         gp_fixed_linear=True,
         gp_noise=gp_noise,
+        gp_inducing_selection=inducing_selection,
         **settings,
     )
 
@@ -236,6 +250,18 @@ def _fit_or_none(ioc: LocalIOC, pairs: Sequence[tuple[Array, Array]], what: str)
         return None
 
 
+@dataclass(frozen=True)
+class LinearBase:
+    """The fixed linear part of a residual GP cost.
+
+    :param weights: the linear IOC's weights (state then action features).
+    :param output_scale: the GP outputs' prior scale (:func:`per_step_cost_scale` of that linear cost).
+    """
+
+    weights: Array
+    output_scale: float
+
+
 def select_gp_noise(
     style: str,
     pairs: Sequence[tuple[Array, Array]],
@@ -244,12 +270,15 @@ def select_gp_noise(
     candidates: Sequence[float],
     folds: int,
     quick: bool = False,
+    base: LinearBase | None = None,
+    inducing_selection: str = "even",
 ) -> tuple[float, list[dict[str, Any]]]:
     """The GP's input noise ``s2`` by cross-validation on the training demos (the holdout is not looked at).
 
-    Demo ``i`` is in validation fold ``i mod folds``. Per fold, the linear IOC and, on its weights, the GP of
-    every candidate are fitted to the other folds' demos (as :func:`run` fits them to all), and paths are
-    planned from the validation demos' starts. Each candidate's paths, pooled over the folds, are compared
+    Demo ``i`` is in validation fold ``i mod folds``. Per fold, the GP of every candidate is fitted to the
+    other folds' demos on a fixed linear base, and paths are planned from the validation demos' starts. The
+    base is ``base`` (the final GP's, fitted to all the training demos, validation folds included) or, if
+    ``None``, a linear IOC fitted to the fold's demos. Each candidate's paths, pooled over the folds, are compared
     with all the training demos by the Table 4.1 statistics; its score is the largest error as a fraction of
     its tolerance (:func:`~sb3_gps.envs.driving.tolerance_ratios`), so a score of at most 1 means the
     acceptance check would pass. The lowest score wins, ties going to the lower sum of ratios.
@@ -261,6 +290,8 @@ def select_gp_noise(
     :param candidates: the values of ``s2`` tried (relative to each input's variance).
     :param folds: the number of folds (at most the number of demos).
     :param quick: smoke-test IOC settings.
+    :param base: the linear base of every fold's GP; ``None`` refits it per fold.
+    :param inducing_selection: how the GPs choose their inducing points (:func:`make_learner`).
     :return: the chosen ``s2`` and one record per candidate (its pooled statistics, ratios, score, seconds).
         With a single candidate that candidate and no records; if every candidate's fit fails, :data:`GP_NOISE`.
     :raises ValueError: with fewer than 2 folds or 2 demos.
@@ -277,17 +308,24 @@ def select_gp_noise(
     for fold in range(folds):
         validation = [p for i, p in enumerate(pairs) if i % folds == fold]
         fitting = [p for i, p in enumerate(pairs) if i % folds != fold]
-        linear_ioc = make_learner("linear", dynamics, scenario, quick)
-        linear = _fit_or_none(linear_ioc, fitting, f"{style} fold {fold} linear")
-        if linear is None or linear_ioc.result_ is None:
+        fold_base = base if base is not None else _fold_linear_base(style, fold, fitting, scenario, dynamics, quick)
+        if fold_base is None:
             failed.update(planned)
             break
-        warm, scale = linear_ioc.result_.weights.copy(), per_step_cost_scale(linear, fitting)
         for s2 in planned:
             if s2 in failed:
                 continue
             start = time.perf_counter()
-            ioc = make_learner("gp", dynamics, scenario, quick, warm_start=warm, output_scale=scale, gp_noise=s2)
+            ioc = make_learner(
+                "gp",
+                dynamics,
+                scenario,
+                quick,
+                warm_start=fold_base.weights,
+                output_scale=fold_base.output_scale,
+                gp_noise=s2,
+                inducing_selection=inducing_selection,
+            )
             cost = _fit_or_none(ioc, fitting, f"{style} fold {fold} GP s2={s2:g}")
             if cost is None:
                 failed.add(s2)
@@ -312,6 +350,22 @@ def select_gp_noise(
         return GP_NOISE, records
     best = min(usable, key=lambda r: (r["score"], sum(r["tolerance_ratios"].values())))
     return float(best["input_noise"]), records
+
+
+def _fold_linear_base(
+    style: str,
+    fold: int,
+    fitting: Sequence[tuple[Array, Array]],
+    scenario: Scenario,
+    dynamics: DrivingDynamics,
+    quick: bool,
+) -> LinearBase | None:
+    """The linear IOC fitted to one fold's demos as a :class:`LinearBase`, or ``None`` if the fit fails."""
+    linear_ioc = make_learner("linear", dynamics, scenario, quick)
+    linear = _fit_or_none(linear_ioc, fitting, f"{style} fold {fold} linear")
+    if linear is None or linear_ioc.result_ is None:
+        return None
+    return LinearBase(linear_ioc.result_.weights.copy(), per_step_cost_scale(linear, fitting))
 
 
 def get_demos(style: str, scenario: Scenario, x0s: Array, T: int, seed: int, path: Path, noise: float) -> DrivingDemos:
@@ -599,6 +653,7 @@ def run(args: argparse.Namespace) -> tuple[dict[str, Any], str]:
                     "the linear part fixed at the linear IOC's weights"
                 ),
                 "max_inducing": GP_INDUCING if not args.quick else 20,
+                "inducing_selection": args.gp_inducing,
                 "max_iter": GP_MAX_ITER if not args.quick else 30,
                 "max_restarts": GP_MAX_RESTARTS,
                 "reg_init_warm": GP_REG_INIT_WARM,
@@ -608,6 +663,7 @@ def run(args: argparse.Namespace) -> tuple[dict[str, Any], str]:
                     f"{args.cv_folds}-fold cross-validation on the training demos: the lowest largest "
                     "Table 4.1 error as a fraction of its tolerance"
                 ),
+                "input_noise_selection_base": args.cv_base,
                 "output_scale": "std of the linear cost per training demo step",
                 "reg_tol": GP_REG_TOL,
                 "max_rounds": GP_MAX_ROUNDS,
@@ -634,8 +690,18 @@ def run(args: argparse.Namespace) -> tuple[dict[str, Any], str]:
             selection: list[dict[str, Any]] = []
             if gp:
                 start = time.perf_counter()
+                # The linear fit came first (order); if it failed, the folds refit their own bases.
+                training_base = LinearBase(warm, warm_scale) if warm is not None else None
                 noise, selection = select_gp_noise(
-                    style, train.pairs(), scenario, dyn, args.gp_noise, args.cv_folds, args.quick
+                    style,
+                    train.pairs(),
+                    scenario,
+                    dyn,
+                    args.gp_noise,
+                    args.cv_folds,
+                    args.quick,
+                    base=training_base if args.cv_base == "training" else None,
+                    inducing_selection=args.gp_inducing,
                 )
                 select_s = time.perf_counter() - start
                 logger.info("%s GP: s2 = %g chosen in %.0fs", style, noise, select_s)
@@ -647,6 +713,7 @@ def run(args: argparse.Namespace) -> tuple[dict[str, Any], str]:
                 warm_start=warm if gp else None,
                 output_scale=warm_scale,
                 gp_noise=noise,
+                inducing_selection=args.gp_inducing,
             )
             start = time.perf_counter()
             try:
@@ -742,6 +809,18 @@ def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.Argu
         "cross-validation on the training demos",
     )
     p.add_argument("--cv-folds", type=int, default=GP_NOISE_FOLDS, help="folds of that cross-validation")
+    p.add_argument(
+        "--cv-base",
+        choices=CV_BASES,
+        default=CV_BASES[0],
+        help="linear base of the folds' GPs: refitted to each fold's demos, or the linear IOC of all training demos",
+    )
+    p.add_argument(
+        "--gp-inducing",
+        choices=INDUCING_SELECTIONS,
+        default="even",
+        help="GP inducing points: evenly spaced in time, or farthest-point sampling in the GP inputs",
+    )
     p.add_argument("--no-gif", action="store_true", help="skip the GIFs")
     p.add_argument("--quick", action="store_true", help="smoke-test IOC settings (not for results)")
     p.add_argument(

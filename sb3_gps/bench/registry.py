@@ -415,9 +415,10 @@ THESIS_EVALUATION = EvalSettings(
 """The thesis' evaluation (10 samples from the training start, noise of the policy removed, T = 500) beside
 10 held-out reset seeds; the stock return is then over the same 500 steps."""
 THESIS_BUDGET = Budget(wall_minutes=30.0, max_iterations=40)
-"""Provisional reduced scale of a fig5.4/fig5.5 run (the thesis plots up to ~100 iterations): 30 minutes or
-40 iterations, whichever comes first, not counting the initial DDP planning's share of the wall budget.
-To be set from the first runs so that both suites at 2 seeds fit the issue's 6 hours."""
+"""Reduced scale of a fig5.4/fig5.5 run (the thesis plots up to ~100 iterations): 40 iterations or 30 minutes,
+whichever comes first. The wall budget includes the initial DDP planning, which a run that loads its plans
+from the cache is charged too (about 480 s of one core on the thesis swimmer at T = 500); its iterations then
+take about 12 s each, so 40 iterations end a swimmer run first, after about 16 minutes."""
 
 register_suite(
     Suite(
