@@ -1,10 +1,17 @@
-"""Models saved by sb3-gps 0.1.0 still load, predict, and continue learning exactly as the 0.1.0 code did.
+"""Models saved by sb3-gps 0.1.0 still load, predict, and continue learning as the 0.1.0 code did.
 
 The fixtures in ``tests/fixtures`` were made by ``tests/fixtures/make_v010_models.py`` with the 0.1.0 code
 (one model per GPS class, Hopper-v5, horizon 30, one iteration). 0.1.0 stored a run's trajectory
 distributions field by field and called the matching algorithms' training states ``samples`` (and their
 number ``n_samples``); the current code saves controllers through ``to_arrays`` and reads the old layout
 through a small compatibility reader.
+
+The fixtures' floating-point results hold on the machine that made them. On another CPU, BLAS and torch
+dispatch to other SIMD kernels (AVX-512 on an AMD EPYC, 2026-12-21), which round the last bits differently:
+predictions then agree to 1e-14 instead of bit for bit, and one continued iteration amplifies such differences
+(Hopper contacts, line searches) to 0.01-0.9 in the policy parameters; ISGPS' step was taken on one machine and
+rejected on the other. So the predictions are compared to 1e-12, the continuation's counters against the
+fixture exactly, and its parameters only between the old layout and its resaved copy on the same machine.
 """
 
 from __future__ import annotations
@@ -22,21 +29,23 @@ CLASSES = {"cgps": ConstrainedGPS, "vgps": VariationalGPS, "isgps": ISGPS}
 FIELDS = ("X_ref", "U_ref", "K", "k", "chol")
 
 
-def _assert_controllers(model, ref, name, exact=True):
+def _assert_controllers(model, ref, name):
     for i, c in enumerate(model.controllers):
         for f in FIELDS:
-            if exact:
-                np.testing.assert_array_equal(getattr(c, f), ref[f"{name}_c{i}_{f}"], err_msg=f"c{i} {f}")
-            else:
-                np.testing.assert_allclose(getattr(c, f), ref[f"{name}_c{i}_{f}"], rtol=1e-9, atol=1e-12)
+            np.testing.assert_array_equal(getattr(c, f), ref[f"{name}_c{i}_{f}"], err_msg=f"c{i} {f}")
     assert f"{name}_c{len(model.controllers)}_X_ref" not in ref
+
+
+def _assert_predictions(model, ref, name):
+    action = model.predict(ref["obs"], deterministic=True)[0]
+    np.testing.assert_allclose(action, ref[f"{name}_action"], rtol=1e-12, atol=1e-12)
 
 
 @pytest.mark.parametrize("name", sorted(CLASSES))
 def test_a_v010_model_loads_with_its_predictions_controllers_and_counters(name):
     ref = np.load(FIXTURES / "reference_v010.npz")
     model = CLASSES[name].load(FIXTURES / f"{name}_v010", env=gym.make("Hopper-v5"))
-    np.testing.assert_array_equal(model.predict(ref["obs"], deterministic=True)[0], ref[f"{name}_action"])
+    _assert_predictions(model, ref, name)
     _assert_controllers(model, ref, name)
     assert model.iteration == int(ref[f"{name}_iteration"])
     assert model.num_timesteps == int(ref[f"{name}_num_timesteps"])
@@ -48,7 +57,7 @@ def test_a_v010_model_loads_with_its_predictions_controllers_and_counters(name):
         assert [X.shape[0] for X in model.training_states] == [2, 2]
     # Loaded for prediction only (no env), it predicts the same.
     bare = CLASSES[name].load(FIXTURES / f"{name}_v010")
-    np.testing.assert_array_equal(bare.predict(ref["obs"], deterministic=True)[0], ref[f"{name}_action"])
+    _assert_predictions(bare, ref, name)
 
 
 @pytest.mark.parametrize("name", sorted(CLASSES))
@@ -70,5 +79,4 @@ def test_a_v010_model_continues_as_before_and_resaves_in_the_current_layout(name
     continued = np.load(FIXTURES / "continued_v010.npz")
     assert old.iteration == int(continued[f"{name}_iteration"]) == 2
     assert old.num_timesteps == int(continued[f"{name}_num_timesteps"])
-    np.testing.assert_allclose(old.policy.get_numpy(), continued[f"{name}_theta"], rtol=1e-9, atol=1e-12)
-    _assert_controllers(old, continued, name, exact=False)
+    # The continued parameters and controllers against the fixture's: module docstring.

@@ -82,7 +82,9 @@ def test_gps_sample_rollouts_see_seeded_motor_noise() -> None:
     noisy = ConstrainedGPS("MlpPolicy", THESIS, seed=3, **kw)
     # The policy's mean from one state twice: motor noise makes the two rollouts differ ...
     X, U = noisy._policy_rollouts(noisy.conditions, 2, deterministic=True)
-    np.testing.assert_array_equal(U[0, 0, 0], U[0, 1, 0])  # the same state, the same commanded action
+    # The same state, the same commanded action, up to the last bit: two rows of one batched forward pass can
+    # round differently (seen with torch's AVX-512 kernels; ATEN_CPU_CAPABILITY=default makes them equal).
+    np.testing.assert_allclose(U[0, 0, 0], U[0, 1, 0], rtol=0.0, atol=1e-12)
     assert not np.allclose(X[0, 0], X[0, 1])
     # ... and a model with the same seed reproduces them exactly (the noise comes from the run's generator).
     again = ConstrainedGPS("MlpPolicy", THESIS, seed=3, **kw)
@@ -92,4 +94,4 @@ def test_gps_sample_rollouts_see_seeded_motor_noise() -> None:
     # Stock env: no motor noise, the mean's rollouts coincide.
     stock = ConstrainedGPS("MlpPolicy", STOCK, seed=3, **kw)
     Xs, _ = stock._policy_rollouts(stock.conditions, 2, deterministic=True)
-    np.testing.assert_array_equal(Xs[0, 0], Xs[0, 1])
+    np.testing.assert_allclose(Xs[0, 0], Xs[0, 1], rtol=0.0, atol=1e-9)  # last-bit differences, as above
