@@ -417,8 +417,9 @@ THESIS_EVALUATION = EvalSettings(
 THESIS_BUDGET = Budget(wall_minutes=30.0, max_iterations=40)
 """Reduced scale of a fig5.4/fig5.5 run (the thesis plots up to ~100 iterations): 40 iterations or 30 minutes,
 whichever comes first. The wall budget includes the initial DDP planning, which a run that loads its plans
-from the cache is charged too (about 480 s of one core on the thesis swimmer at T = 500); its iterations then
-take about 12 s each, so 40 iterations end a swimmer run first, after about 16 minutes."""
+from the cache is charged too (447 s on the thesis swimmer at T = 500, planned on one core). On that swimmer
+(fig5.4, 2026-12-21) ISGPS iterations took about 10 s, so 40 iterations ended its runs after about 15 minutes;
+DAgger's grow with its aggregated data (65 s at iteration 35), and the 30 minutes ended those first."""
 
 register_suite(
     Suite(
