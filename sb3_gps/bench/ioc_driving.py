@@ -691,7 +691,6 @@ def run(args: argparse.Namespace) -> tuple[dict[str, Any], str]:
             if gp:
                 start = time.perf_counter()
                 # The linear fit came first (order); if it failed, the folds refit their own bases.
-                training_base = LinearBase(warm, warm_scale) if warm is not None else None
                 noise, selection = select_gp_noise(
                     style,
                     train.pairs(),
@@ -700,7 +699,7 @@ def run(args: argparse.Namespace) -> tuple[dict[str, Any], str]:
                     args.gp_noise,
                     args.cv_folds,
                     args.quick,
-                    base=training_base if args.cv_base == "training" else None,
+                    base=LinearBase(warm, warm_scale) if args.cv_base == "training" and warm is not None else None,
                     inducing_selection=args.gp_inducing,
                 )
                 select_s = time.perf_counter() - start
