@@ -89,6 +89,21 @@ def test_registered_baselines_build_their_class_with_the_suite_settings(name):
         assert getattr(model, k) == v, k
 
 
+@pytest.mark.parametrize(("cap", "anneal"), [(40, 20), (150, 50), (None, 50), (1, 1)])
+def test_vgps_is_built_with_the_bench_policy_std_and_anneals_by_half_an_iteration_cap(cap, anneal):
+    from sb3_gps import VariationalGPS
+    from sb3_gps.bench.registry import VGPS_POLICY_ACTION_STD
+
+    budget = Budget(wall_minutes=30.0, max_iterations=cap)
+    gps = SUITES["fig5.5"].gps
+    run = RunSpec(suite="t", env_id="sb3_gps/ThesisSwimmer-v0", algo="vgps", seed=3, budget=budget, gps=gps)
+    model = ALGORITHMS["vgps"].build(run, None)
+    assert type(model) is VariationalGPS and model.horizon == 500 and model.n_training_states == 5
+    assert model.policy_action_std == VGPS_POLICY_ACTION_STD and not model.learn_policy_covariance
+    assert model.anneal_iterations == anneal
+    assert model.alpha(anneal) == pytest.approx(0.1) and model.alpha(0) == pytest.approx(1.0)
+
+
 def test_training_start_evaluation_starts_every_sample_at_the_training_state_with_its_own_noise():
     settings = EvalSettings(seeds=(1000,), max_steps=40, cost_horizon=40, training_start_samples=3)
     env = gym.make("sb3_gps/ThesisHopper-v0")

@@ -145,8 +145,9 @@ def _lq_problem(T=6, ndx=3, nu=2, seed=7):
     return A, B, derivs, residual, M_pi, Sig, lam, S0
 
 
-def _lagrangian(K, cov, A, B, derivs, residual, M_pi, Sig, lam, S0):
-    """The Laplace-approximated Lagrangian of §5.4.1 in (K, A) at a fixed mean, assembled directly."""
+def _lagrangian(K, cov, A, B, derivs, residual, M_pi, Sig, lam, S0, noise=None):
+    """The Laplace-approximated Lagrangian of §5.4.1 in (K, A) at a fixed mean, assembled directly (``noise``:
+    the dynamics noise ``F_t`` added to each next state covariance)."""
     T, ndx, nu = B.shape
     S = S0
     total = 0.0
@@ -159,17 +160,22 @@ def _lagrangian(K, cov, A, B, derivs, residual, M_pi, Sig, lam, S0):
         total += 0.5 * np.trace(Sigma @ H) - 0.5 * logdet + 0.5 * lam[t] * logdet
         total += 0.5 * lam[t] * (residual[t] @ P @ residual[t] + np.trace(P @ Sig) + np.trace(S @ D.T @ P @ D))
         F = np.hstack([A[t], B[t]])
-        S = F @ Sigma @ F.T
+        S = F @ Sigma @ F.T + (0.0 if noise is None else noise[t])
     return total + 0.5 * np.trace(S @ derivs.lxx[T])
 
 
-def test_covariance_pass_reaches_a_stationary_point_of_the_lagrangian():
+@pytest.mark.parametrize("with_noise", [False, True], ids=["deterministic", "dynamics-noise"])
+def test_covariance_pass_reaches_a_stationary_point_of_the_lagrangian(with_noise):
     A, B, derivs, r, M_pi, Sig, lam, S0 = _lq_problem()
     T, ndx, nu = B.shape
     K0 = np.zeros((T, nu, ndx))
     cov0 = np.stack([np.eye(nu)] * T)
-    res = covariance_pass(A, B, derivs, r, M_pi, Sig, lam, K0, cov0, S0, sweeps=30, inner_iterations=50, tol=1e-13)
-    args = (A, B, derivs, r, M_pi, Sig, lam, S0)
+    rng = np.random.default_rng(13)
+    noise = np.stack([_spd(rng, ndx, 0.05) for _ in range(T)]) if with_noise else None
+    res = covariance_pass(
+        A, B, derivs, r, M_pi, Sig, lam, K0, cov0, S0, sweeps=30, inner_iterations=50, tol=1e-13, dynamics_cov=noise
+    )
+    args = (A, B, derivs, r, M_pi, Sig, lam, S0, noise)
     L0 = _lagrangian(res.K, res.cov, *args)
     eps = 1e-6
     grad_K = np.zeros_like(res.K)
@@ -233,3 +239,23 @@ def test_covariance_pass_keeps_A_positive_definite_when_the_care_solution_is_sin
     # The floor is relative: nothing is lifted on a well-posed problem (checked with regularized_steps == 0
     # in the stationarity test above), and here only the singular direction is.
     assert np.all(w[:, -1] / w[:, 0] <= 1.0001e12)
+
+
+def test_covariance_pass_adds_the_dynamics_noise_to_the_state_covariances_only():
+    """``F_t`` (the env's motor noise) widens every ``S_{t+1}`` by itself and its propagation under the returned
+    ``K``, ``A`` (an independent recursion of the thesis' marginal formula)."""
+    A, B, derivs, r, M_pi, Sig, lam, S0 = _lq_problem(seed=11)
+    T, ndx, nu = B.shape
+    rng = np.random.default_rng(12)
+    F = np.stack([_spd(rng, ndx, 0.05) for _ in range(T)])
+    K0, cov0 = np.zeros((T, nu, ndx)), np.stack([np.eye(nu)] * T)
+    quiet = covariance_pass(A, B, derivs, r, M_pi, Sig, lam, K0, cov0, S0)
+    noisy = covariance_pass(A, B, derivs, r, M_pi, Sig, lam, K0, cov0, S0, dynamics_cov=F)
+    S = S0
+    for t in range(T):
+        K = noisy.K[t]
+        Sigma = np.block([[S, S @ K.T], [K @ S, K @ S @ K.T + noisy.cov[t]]])
+        G = np.hstack([A[t], B[t]])
+        S = G @ Sigma @ G.T + F[t]
+        np.testing.assert_allclose(noisy.state_cov[t + 1], S, rtol=1e-10, atol=1e-12)
+    assert np.all(np.linalg.eigvalsh(noisy.state_cov[1:] - quiet.state_cov[1:]) > 0.0)

@@ -95,3 +95,31 @@ def test_gps_sample_rollouts_see_seeded_motor_noise() -> None:
     stock = ConstrainedGPS("MlpPolicy", STOCK, seed=3, **kw)
     Xs, _ = stock._policy_rollouts(stock.conditions, 2, deterministic=True)
     np.testing.assert_allclose(Xs[0, 0], Xs[0, 1], rtol=0.0, atol=1e-9)  # last-bit differences, as above
+
+
+def test_distribution_matching_marginals_include_the_motor_noise() -> None:
+    """The training-state marginals carry the thesis' ``F_t = B_t diag(sigma_m^2) B_t^T`` on a noisy model
+    (an independent recursion of §5.3.2's formula) and none on a stock env."""
+    from sb3_gps.trajopt.controller import LinearGaussianController
+
+    kw = {"horizon": T, "n_conditions": 1, "n_threads": 1}
+    rng = np.random.default_rng(4)
+    for env_id in (THESIS, STOCK):
+        model = ConstrainedGPS("MlpPolicy", env_id, seed=3, **kw)
+        dyn = model._dyn()
+        nx, ndx, nu = dyn.nx, dyn.ndx, dyn.nu
+        X = np.broadcast_to(model.conditions[0], (T + 1, nx)).copy()
+        K = 0.3 * rng.normal(size=(T, nu, ndx))
+        cov = np.stack([np.diag(rng.uniform(0.01, 0.05, nu)) for _ in range(T)])
+        q = LinearGaussianController.from_covariance(X, np.zeros((T, nu)), K, None, cov, dyn.state_diff)
+        A = np.eye(ndx) + 0.05 * rng.normal(size=(T, ndx, ndx))
+        B = 0.2 * rng.normal(size=(T, ndx, nu))
+        var = np.zeros(nu) if dyn.motor_noise_std is None else dyn.motor_noise_std**2
+        S = np.zeros((ndx, ndx))
+        expected = [S]
+        for t in range(T):
+            closed = A[t] + B[t] @ K[t]
+            S = closed @ S @ closed.T + B[t] @ (cov[t] + np.diag(var)) @ B[t].T
+            expected.append(S)
+        np.testing.assert_allclose(model._state_marginal(q, A, B), np.array(expected), rtol=1e-10, atol=1e-14)
+        assert (dyn.motor_noise_std is not None) == (env_id == THESIS)

@@ -178,6 +178,7 @@ class ConstrainedGPS(DistributionMatchingGPS):
                 np.zeros((dyn.ndx, dyn.ndx)),
                 sweeps=self.covariance_sweeps,
                 inner_iterations=self.covariance_inner_iterations,
+                dynamics_cov=self._motor_noise_cov(Bd),
             )
             regularized = cp.regularized_steps
             state_cov = cp.state_cov

@@ -209,10 +209,26 @@ class DistributionMatchingGPS(GuidedPolicySearch):
         dx = np.einsum("tij,ntj->nti", psd_sqrt(self.state_covs[i][:T]), z)
         return np.asarray(dyn.state_add(np.broadcast_to(q.X_ref[:T], dx.shape[:2] + (dyn.nx,)), dx))
 
+    def _motor_noise_cov(self, B: Array) -> Array | None:
+        """The dynamics noise ``F_t = B_t diag(sigma_m^2) B_t^T`` ``[T, ndx, ndx]`` of the env's motor noise
+        (thesis §5.3.2's ``F_t``), or ``None`` for an env without it.
+
+        The sample and policy rollouts add the motor noise to every commanded action, so states are spread by
+        it as much as by q_i's own action noise; marginals without it are narrower than the states the policy
+        meets (on the thesis swimmer, motor noise of std 0.1 against a median q_i action std of 0.12), and the
+        policy is then never trained at the deviations it has to correct. Noise on an action that the
+        simulator clamps at ``ctrlrange`` is partly clipped, so this overstates it there.
+        """
+        std = self._dyn().motor_noise_std
+        if std is None:
+            return None
+        return np.einsum("tiu,u,tju->tij", B, np.asarray(std, dtype=np.float64) ** 2, B)
+
     def _state_marginal(self, q: LinearGaussianController, A: Array, B: Array) -> Array:
-        """``S_t [T + 1, ndx, ndx]`` of ``q`` under the dynamics Jacobians ``A, B``, from a known start."""
+        """``S_t [T + 1, ndx, ndx]`` of ``q`` under the dynamics Jacobians ``A, B`` and the env's motor noise
+        (:meth:`_motor_noise_cov`), from a known start."""
         ndx = self._dyn().ndx
-        return q.marginals(A, B, np.zeros(ndx), np.zeros((ndx, ndx))).dx_cov
+        return q.marginals(A, B, np.zeros(ndx), np.zeros((ndx, ndx)), dynamics_cov=self._motor_noise_cov(B)).dx_cov
 
     def _steps_inside_marginal(self, i: int, X: Array) -> int:
         """How many leading steps of a policy rollout ``X[T + 1, nx]`` stay inside q_i's state marginal.

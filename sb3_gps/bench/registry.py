@@ -136,13 +136,37 @@ def _common(run: RunSpec, tensorboard_log: str | None) -> dict[str, Any]:
     }
 
 
-def _gps_builder(cls: type[ConstrainedGPS] | type[VariationalGPS]) -> Builder:
+def _gps_builder(cls: type[ConstrainedGPS]) -> Builder:
     def build(run: RunSpec, tensorboard_log: str | None) -> BaseAlgorithm:
         return cls(
             "MlpPolicy", run.env_id, n_training_states=run.gps.n_training_states, **_common(run, tensorboard_log)
         )
 
     return build
+
+
+#: VariationalGPS' fixed policy action std in the benchmark, as a fraction of half the control range. The class'
+#: default, the bound's maximizer at the initial distributions (their mean action variance), is 0.23 on the thesis
+#: swimmer against a median q_i action std of 0.12: the E-step's ``-log pi`` term is then too weak against the
+#: cost to pull q_i toward what the policy reproduces, and the policy never tracked q_i (README, fig5.5).
+VGPS_POLICY_ACTION_STD = 0.05
+#: The thesis anneals ``alpha`` from 1 to 0.1 "by the 50th iteration" (§5.3.4).
+VGPS_ANNEAL_ITERATIONS = 50
+
+
+def _build_vgps(run: RunSpec, tensorboard_log: str | None) -> BaseAlgorithm:
+    # A run capped below the thesis' 50 iterations (the reduced-scale fig5.5) reaches alpha_K at half its cap, so
+    # that its last iterations fit the policy at the final, least risk-seeking cost scale.
+    cap = run.budget.max_iterations
+    anneal = VGPS_ANNEAL_ITERATIONS if cap is None else min(VGPS_ANNEAL_ITERATIONS, max(cap // 2, 1))
+    return VariationalGPS(
+        "MlpPolicy",
+        run.env_id,
+        n_training_states=run.gps.n_training_states,
+        policy_action_std=VGPS_POLICY_ACTION_STD,
+        anneal_iterations=anneal,
+        **_common(run, tensorboard_log),
+    )
 
 
 @dataclass(frozen=True)
@@ -296,7 +320,7 @@ register_algorithm(AlgoSpec("cgps", "gps", "ConstrainedGPS (thesis §5.4)", _gps
 register_algorithm(
     AlgoSpec("mpcgps", "gps", "MPCGuidedGPS: DAgger on a replanning soft-iLQG teacher (§5.2 adaptive)", _build_mpcgps)
 )
-register_algorithm(AlgoSpec("vgps", "gps", "VariationalGPS (thesis §5.3)", _gps_builder(VariationalGPS)))
+register_algorithm(AlgoSpec("vgps", "gps", "VariationalGPS (thesis §5.3)", _build_vgps))
 register_algorithm(
     AlgoSpec("isgps", "gps", "ISGPS, importance-sampled GPS (thesis §5.2)", _isgps_builder(ISGPSVariant()))
 )

@@ -85,14 +85,14 @@ def _floor_relative_eigenvalues(A: Array, rel: float) -> tuple[Array, bool]:
     return (V * np.maximum(w, floor)) @ V.T, True
 
 
-def _propagate_state_cov(Ad: Array, Bd: Array, K: Array, cov: Array, S0: Array) -> Array:
-    """``S_{t+1} = [A B] [[S, S K^T], [K S, K S K^T + A_t]] [A B]^T`` (deterministic dynamics)."""
+def _propagate_state_cov(Ad: Array, Bd: Array, K: Array, cov: Array, S0: Array, noise: Array) -> Array:
+    """``S_{t+1} = [A B] [[S, S K^T], [K S, K S K^T + A_t]] [A B]^T + F_t`` (``noise`` is ``F [T, ndx, ndx]``)."""
     T = K.shape[0]
     S = np.empty((T + 1,) + S0.shape)
     S[0] = S0
     for t in range(T):
-        F = Ad[t] + Bd[t] @ K[t]
-        St = F @ S[t] @ F.T + Bd[t] @ cov[t] @ Bd[t].T
+        closed_loop = Ad[t] + Bd[t] @ K[t]
+        St = closed_loop @ S[t] @ closed_loop.T + Bd[t] @ cov[t] @ Bd[t].T + noise[t]
         S[t + 1] = 0.5 * (St + St.T)
     return S
 
@@ -114,6 +114,7 @@ def covariance_pass(
     min_eig: float = 1e-8,
     min_relative_eig: float = 1e-12,
     tol: float = 1e-6,
+    dynamics_cov: ArrayLike | None = None,
 ) -> CovariancePassResult:
     """Update ``K_t`` and ``A_t`` around a fixed mean (Algorithm 4 lines 12-21).
 
@@ -141,6 +142,9 @@ def covariance_pass(
         1e-12). For ``lambda >= 1`` the CARE's solution is singular where ``M`` is (a policy covariance that
         has collapsed in some direction, or round-off), and ``A_t^{-1}`` is the next step's precision.
     :param tol: stop the inner iterations when ``A`` changes by less than this, relatively (default 1e-6).
+    :param dynamics_cov: dynamics noise covariance ``F_t`` added to every ``S_{t+1}``, ``[ndx, ndx]`` or
+        ``[T, ndx, ndx]`` (default ``None``: deterministic dynamics). Through the ``S_t`` it reaches ``A_t``
+        (eq. 5.14 weighs the feedback mismatch ``D S_t D^T``) and with it ``K_t``.
     :return: the new ``K``, ``A`` and the state covariances under them.
     """
     Ad_a = np.asarray(Ad, dtype=np.float64)
@@ -153,10 +157,12 @@ def covariance_pass(
     K = np.array(K_init, dtype=np.float64)
     cov = np.array(cov_init, dtype=np.float64)
     S0_a = np.asarray(S0, dtype=np.float64)
+    noise = np.zeros((T, ndx, ndx)) if dynamics_cov is None else np.asarray(dynamics_cov, dtype=np.float64)
+    noise = np.broadcast_to(noise, (T, ndx, ndx))
     mean_term = Sig + r[:, :, None] * r[:, None, :]
     regularized = 0
     max_change = 0.0
-    S = _propagate_state_cov(Ad_a, Bd_a, K, cov, S0_a)
+    S = _propagate_state_cov(Ad_a, Bd_a, K, cov, S0_a, noise)
     for _ in range(max(int(sweeps), 1)):
         regularized = 0
         max_change = 0.0
@@ -195,5 +201,5 @@ def covariance_pass(
             D = K_t - Mp[t]
             Vxx = Q_xx + Q_ux.T @ K_t + K_t.T @ Q_ux + K_t.T @ Q_uu @ K_t + la[t] * D.T @ P @ D
             Vxx = 0.5 * (Vxx + Vxx.T)
-        S = _propagate_state_cov(Ad_a, Bd_a, K, cov, S0_a)
+        S = _propagate_state_cov(Ad_a, Bd_a, K, cov, S0_a, noise)
     return CovariancePassResult(K=K, cov=cov, state_cov=S, regularized_steps=regularized, max_change=max_change)
