@@ -92,7 +92,7 @@ def test_registered_baselines_build_their_class_with_the_suite_settings(name):
 @pytest.mark.parametrize(("cap", "anneal"), [(40, 20), (150, 50), (None, 50), (1, 1)])
 def test_vgps_is_built_with_the_bench_policy_std_and_anneals_by_half_an_iteration_cap(cap, anneal):
     from sb3_gps import VariationalGPS
-    from sb3_gps.bench.registry import VGPS_POLICY_ACTION_STD
+    from sb3_gps.bench.registry import VGPS_POLICY_ACTION_STD, VGPS_POLICY_FIT_ITERATIONS
 
     budget = Budget(wall_minutes=30.0, max_iterations=cap)
     gps = SUITES["fig5.5"].gps
@@ -101,6 +101,7 @@ def test_vgps_is_built_with_the_bench_policy_std_and_anneals_by_half_an_iteratio
     assert type(model) is VariationalGPS and model.horizon == 500 and model.n_training_states == 5
     assert model.policy_action_std == VGPS_POLICY_ACTION_STD and not model.learn_policy_covariance
     assert model.anneal_iterations == anneal
+    assert model.policy_fit_iterations == max(gps.policy_fit_iterations, VGPS_POLICY_FIT_ITERATIONS) == 300
     assert model.alpha(anneal) == pytest.approx(0.1) and model.alpha(0) == pytest.approx(1.0)
 
 

@@ -152,6 +152,11 @@ def _gps_builder(cls: type[ConstrainedGPS]) -> Builder:
 VGPS_POLICY_ACTION_STD = 0.05
 #: The thesis anneals ``alpha`` from 1 to 0.1 "by the 50th iteration" (§5.3.4).
 VGPS_ANNEAL_ITERATIONS = 50
+#: The fewest L-BFGS iterations of VariationalGPS' M-step in the benchmark. Its M-step is the whole policy update
+#: (Algorithm 2 line 4, "standard nonlinear optimization"); at the suites' 100 the thesis swimmer's residual
+#: ``|mu_pi - mu_q|`` fell by about 2 % an iteration and had not reached the 0.066 at which the policy first
+#: tracked q_i, which 300 reached by iteration 8 (0.5 s per 100 iterations against 8 s of E-step).
+VGPS_POLICY_FIT_ITERATIONS = 300
 
 
 def _build_vgps(run: RunSpec, tensorboard_log: str | None) -> BaseAlgorithm:
@@ -165,7 +170,10 @@ def _build_vgps(run: RunSpec, tensorboard_log: str | None) -> BaseAlgorithm:
         n_training_states=run.gps.n_training_states,
         policy_action_std=VGPS_POLICY_ACTION_STD,
         anneal_iterations=anneal,
-        **_common(run, tensorboard_log),
+        **{
+            **_common(run, tensorboard_log),
+            "policy_fit_iterations": max(run.gps.policy_fit_iterations, VGPS_POLICY_FIT_ITERATIONS),
+        },
     )
 
 
