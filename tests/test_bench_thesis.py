@@ -100,7 +100,7 @@ def test_vgps_is_built_with_the_bench_policy_std_and_anneals_by_half_an_iteratio
     model = ALGORITHMS["vgps"].build(run, None)
     assert type(model) is VariationalGPS and model.horizon == 500 and model.n_training_states == 5
     assert model.policy_action_std == VGPS_POLICY_ACTION_STD and not model.learn_policy_covariance
-    assert model.anneal_iterations == anneal
+    assert model.anneal_iterations == anneal and model.marginals_with_motor_noise
     assert model.policy_fit_iterations == max(gps.policy_fit_iterations, VGPS_POLICY_FIT_ITERATIONS) == 300
     assert model.alpha(anneal) == pytest.approx(0.1) and model.alpha(0) == pytest.approx(1.0)
 

@@ -98,14 +98,15 @@ def test_gps_sample_rollouts_see_seeded_motor_noise() -> None:
 
 
 def test_distribution_matching_marginals_include_the_motor_noise() -> None:
-    """The training-state marginals carry the thesis' ``F_t = B_t diag(sigma_m^2) B_t^T`` on a noisy model
-    (an independent recursion of §5.3.2's formula) and none on a stock env."""
+    """With ``marginals_with_motor_noise`` the training-state marginals carry the thesis'
+    ``F_t = B_t diag(sigma_m^2) B_t^T`` on a noisy model (an independent recursion of §5.3.2's formula) and none
+    on a stock env; without it (the default) none on either."""
     from sb3_gps.trajopt.controller import LinearGaussianController
 
     kw = {"horizon": T, "n_conditions": 1, "n_threads": 1}
     rng = np.random.default_rng(4)
-    for env_id in (THESIS, STOCK):
-        model = ConstrainedGPS("MlpPolicy", env_id, seed=3, **kw)
+    for env_id, with_noise in ((THESIS, True), (STOCK, True), (THESIS, False)):
+        model = ConstrainedGPS("MlpPolicy", env_id, seed=3, marginals_with_motor_noise=with_noise, **kw)
         dyn = model._dyn()
         nx, ndx, nu = dyn.nx, dyn.ndx, dyn.nu
         X = np.broadcast_to(model.conditions[0], (T + 1, nx)).copy()
@@ -114,7 +115,7 @@ def test_distribution_matching_marginals_include_the_motor_noise() -> None:
         q = LinearGaussianController.from_covariance(X, np.zeros((T, nu)), K, None, cov, dyn.state_diff)
         A = np.eye(ndx) + 0.05 * rng.normal(size=(T, ndx, ndx))
         B = 0.2 * rng.normal(size=(T, ndx, nu))
-        var = np.zeros(nu) if dyn.motor_noise_std is None else dyn.motor_noise_std**2
+        var = np.zeros(nu) if dyn.motor_noise_std is None or not with_noise else dyn.motor_noise_std**2
         S = np.zeros((ndx, ndx))
         expected = [S]
         for t in range(T):

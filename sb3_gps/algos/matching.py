@@ -112,6 +112,11 @@ class DistributionMatchingGPS(GuidedPolicySearch):
         stay inside q_i's state marginal, to q_i's feedback law there (default ``True``).
     :param clip_targets: clip the policy's targets (and the KL's q means) to the control bounds, where the
         simulator clamps actions anyway (default ``False``).
+    :param marginals_with_motor_noise: on an env with motor noise (the thesis models), propagate q_i's state
+        marginals with the thesis' dynamics noise ``F_t = B_t diag(sigma_m^2) B_t^T`` (§5.3.2), so that the
+        training states spread as the noisy rollouts do (default ``False``: the marginals of q_i's own action
+        noise, which the thesis swimmer's ConstrainedGPS results were measured with; see
+        :meth:`_motor_noise_cov`). No effect on an env without motor noise.
     :param kwargs: the shared settings of :class:`~sb3_gps.algos.base.GuidedPolicySearch` (``temperature``,
         ``initial_action_std``, ...).
     :raises ValueError: on out-of-range settings.
@@ -132,6 +137,7 @@ class DistributionMatchingGPS(GuidedPolicySearch):
         policy_samples: int = 4,
         train_on_policy_states: bool = True,
         clip_targets: bool = False,
+        marginals_with_motor_noise: bool = False,
         **kwargs: Any,
     ) -> None:
         if "n_samples" in kwargs:
@@ -153,6 +159,7 @@ class DistributionMatchingGPS(GuidedPolicySearch):
         self.policy_states: list[Array] = []
         self.train_on_policy_states = bool(train_on_policy_states)
         self.clip_targets = bool(clip_targets)
+        self.marginals_with_motor_noise = bool(marginals_with_motor_noise)
         super().__init__(policy, env, **kwargs)
 
     @property
@@ -211,16 +218,19 @@ class DistributionMatchingGPS(GuidedPolicySearch):
 
     def _motor_noise_cov(self, B: Array) -> Array | None:
         """The dynamics noise ``F_t = B_t diag(sigma_m^2) B_t^T`` ``[T, ndx, ndx]`` of the env's motor noise
-        (thesis §5.3.2's ``F_t``), or ``None`` for an env without it.
+        (thesis §5.3.2's ``F_t``) with :attr:`marginals_with_motor_noise`, else (or for an env without motor
+        noise) ``None``.
 
         The sample and policy rollouts add the motor noise to every commanded action, so states are spread by
-        it as much as by q_i's own action noise; marginals without it are narrower than the states the policy
-        meets (on the thesis swimmer, motor noise of std 0.1 against a median q_i action std of 0.12), and the
-        policy is then never trained at the deviations it has to correct. Noise on an action that the
-        simulator clamps at ``ctrlrange`` is partly clipped, so this overstates it there.
+        it as much as by q_i's own action noise (on the thesis swimmer, motor noise of std 0.1 against a median
+        q_i action std of 0.12); marginals without it are narrower than the states the policy meets. Measured on
+        the thesis swimmer (README, fig5.5): with it, VariationalGPS' policy tracked q_i where it had not;
+        ConstrainedGPS with 50 hidden units did worse with it (held-out 747 and 396 against 282 and 289), as its
+        policy then fits q_i's linear feedback over wider states. Noise on an action that the simulator clamps
+        at ``ctrlrange`` is partly clipped, so this overstates it there.
         """
         std = self._dyn().motor_noise_std
-        if std is None:
+        if std is None or not self.marginals_with_motor_noise:
             return None
         return np.einsum("tiu,u,tju->tij", B, np.asarray(std, dtype=np.float64) ** 2, B)
 

@@ -26,7 +26,10 @@ mean over conditions and steps of the initial distributions' action variances (t
 ``A_t = Q_uu^{-1}``), set once after the initial fit. ``learn_policy_covariance=True`` instead maximizes the
 bound over a diagonal ``Sigma_pi`` too, ``sigma_j^2 = mean (mu_pi - mu_q)_j^2 + (Sigma_q)_jj``; note that this
 EM fixed point contracts: the E-step's ``Q_uu + Sigma_pi^{-1}`` shrinks ``Sigma_q``, which shrinks
-``Sigma_pi``, which is why the thesis keeps it fixed.
+``Sigma_pi``, which is why the thesis keeps it fixed. The fixed value sets how hard the E-step pulls ``q_i``
+toward the policy: on the thesis swimmer the default is 0.23 against a median ``q_i`` action std of 0.12, and
+the policy never tracked ``q_i`` in 40 iterations; the benchmark sets ``policy_action_std=0.05``
+(``sb3_gps.bench.registry.VGPS_POLICY_ACTION_STD``; measured in the README's fig5.5 section).
 
 Shared with constrained GPS (:mod:`sb3_gps.algos.matching`): conditions, initial distributions (MPC + soft
 iLQG or demonstrations), training states from the Laplace marginals, the optional fit at the policy's own

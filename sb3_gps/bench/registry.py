@@ -170,6 +170,7 @@ def _build_vgps(run: RunSpec, tensorboard_log: str | None) -> BaseAlgorithm:
         n_training_states=run.gps.n_training_states,
         policy_action_std=VGPS_POLICY_ACTION_STD,
         anneal_iterations=anneal,
+        marginals_with_motor_noise=True,
         **{
             **_common(run, tensorboard_log),
             "policy_fit_iterations": max(run.gps.policy_fit_iterations, VGPS_POLICY_FIT_ITERATIONS),
