@@ -144,14 +144,25 @@ class KeepBestPolicy(BaseCallback):
             and self.evaluations[-1][0] != getattr(self.model, "iteration", None)
         ):
             self._evaluate()  # the final policy competes too
-        if self.restore_at_end and self._best_state is not None:
-            self.model.policy.load_state_dict(self._best_state)
-            venv = self.model.get_env()
-            if self._best_obs_rms is not None and venv is not None and hasattr(venv, "obs_rms"):
-                venv.obs_rms = copy.deepcopy(self._best_obs_rms)  # type: ignore[attr-defined]
-            if self.verbose:
-                logger.info(
-                    "KeepBestPolicy: restored iteration %d's policy (held-out return %.1f)",
-                    self.best_iteration,
-                    self.best_return,
-                )
+        if self.restore_at_end:
+            self.restore_best()
+
+    def restore_best(self) -> bool:
+        """Load the best policy's parameters (and the VecNormalize statistics it was judged with) into the
+        model; with ``restore_at_end=False`` the caller does this after looking at the last policy.
+
+        :return: whether there was an evaluated policy to restore.
+        """
+        if self._best_state is None:
+            return False
+        self.model.policy.load_state_dict(self._best_state)
+        venv = self.model.get_env()
+        if self._best_obs_rms is not None and venv is not None and hasattr(venv, "obs_rms"):
+            venv.obs_rms = copy.deepcopy(self._best_obs_rms)  # type: ignore[attr-defined]
+        if self.verbose:
+            logger.info(
+                "KeepBestPolicy: restored iteration %d's policy (held-out return %.1f)",
+                self.best_iteration,
+                self.best_return,
+            )
+        return True

@@ -157,11 +157,15 @@ def test_cut_down_fig54_run_of_the_policy_gradient_reports_the_training_start(tm
     assert result is not None and result["iterations"] == 1 and result["spec"]["gps"]["hidden"] == [4]
     assert result["env_steps"] == 30 * (1 + 3) == result["sim_steps"]
     assert "guiding_cost" not in result["extra"]
-    start = result["extra"]["training_start"]
+    start, last = result["extra"]["training_start"], result["extra"]["training_start_last"]
     assert len(start["episodes"]) == 2 and np.isfinite(start["cost"])
+    assert len(last["episodes"]) == 2 and np.isfinite(last["cost"])
+    assert [e["seed"] for e in last["episodes"]] == [e["seed"] for e in start["episodes"]]  # the same noise
+    if result["policy_kept"]["position"] == result["iterations"]:  # the kept policy is the last one
+        assert last["cost"] == start["cost"]
     assert main(["report", str(tmp_path)]) == 0
     md = (tmp_path / "report" / "report.md").read_text()
-    assert "cost from training start |" in md
+    assert "cost from training start | last policy from training start |" in md
     (row,) = [line for line in md.splitlines() if line.startswith("| test-fig5.4 | sb3_gps/ThesisSwimmer-v0 | pg-h4 |")]
-    assert row.rstrip(" |").endswith(f"{start['cost']:.3g} (0)")
+    assert row.rstrip(" |").endswith(f"{start['cost']:.3g} (0) | {last['cost']:.3g} (0)")
     assert (tmp_path / "report" / "test-fig5.4_sb3_gps_ThesisSwimmer-v0.png").is_file()

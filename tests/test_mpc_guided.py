@@ -191,6 +191,27 @@ def test_keep_best_policy_restores_the_best_evaluated_policy() -> None:
     assert np.mean([ep.total_reward for ep in again]) == keep.best_return
 
 
+def test_keep_best_policy_can_leave_the_last_policy_until_asked() -> None:
+    """``restore_at_end=False`` leaves the last policy in the model (the bench measures it first);
+    ``restore_best`` then brings the best one back."""
+    from sb3_gps.callbacks import KeepBestPolicy
+
+    model = small_model(horizon=10)
+    keep = KeepBestPolicy(PENDULUM, seeds=[2000, 2001], max_steps=40, restore_at_end=False)
+    assert not keep.restore_best()  # nothing evaluated yet
+    model.learn(10**6, callback=[keep, StopTrainingOnIterations(3)])
+
+    def score() -> float:
+        episodes = evaluate_policy_episodes(
+            lambda o: model.predict(o, deterministic=True)[0], PENDULUM, [2000, 2001], max_steps=40
+        )
+        return float(np.mean([ep.total_reward for ep in episodes]))
+
+    assert score() == keep.evaluations[-1][1]  # the last policy, as the final check scored it
+    assert keep.restore_best()
+    assert score() == keep.best_return
+
+
 def test_keep_best_policy_judges_and_restores_sb3_models_through_their_vecnormalize() -> None:
     """An SB3 model trained under VecNormalize (rl-zoo3's ``normalize: true``) is judged on normalized
     observations, and its best policy comes back with the normalization it was judged with."""

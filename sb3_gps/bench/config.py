@@ -67,7 +67,9 @@ class EvalSettings:
         samples" of the deterministic policy from the training start (0, the default, skips it). The
         episodes start from reset seed ``training_start_seed``'s state (the GPS classes' first condition)
         and differ only by the env's own noise (a thesis model's motor noise), drawn with the reset seeds
-        ``training_start_noise_seed, training_start_noise_seed + 1, ...``.
+        ``training_start_noise_seed, training_start_noise_seed + 1, ...``. With a keep-best rule it is measured
+        for the last policy too (``result.json``: ``extra.training_start_last``), before the kept one replaces
+        it: the thesis plots each iteration's own policy.
     :param training_start_seed: the reset seed of the training start (0, the GPS classes' default).
     :param training_start_noise_seed: first reset seed of those episodes' noise.
     :param keep_best_seeds: reset seeds on which every method's policy is judged during training to keep its

@@ -30,9 +30,12 @@ METRICS = (
     "train_wall_s",
     "iterations",
     "start_cost",
+    "start_cost_last",
 )
 """``start_cost``: the thesis' measure, the mean GPS cost of the samples from the training start
-(``EvalSettings.training_start_samples``; absent, and so omitted, in suites that do not ask for it)."""
+(``EvalSettings.training_start_samples``; absent, and so omitted, in suites that do not ask for it), of the
+policy the run kept; ``start_cost_last``: the same of the last policy (the kept one under the rule "last"; absent
+in results written before it was recorded)."""
 """Summarized quantities (final evaluation and budgets used)."""
 
 
@@ -106,8 +109,11 @@ def _label(result: dict[str, Any]) -> str:
 
 def _metric(result: dict[str, Any], name: str) -> float:
     final = result["final"]
-    if name == "start_cost":
-        start = result.get("extra", {}).get("training_start")
+    if name in ("start_cost", "start_cost_last"):
+        extra = result.get("extra", {})
+        kept_is_last = result.get("policy_kept", {}).get("rule") == "last"
+        key = "training_start" if name == "start_cost" or kept_is_last else "training_start_last"
+        start = extra.get(key)
         return float("nan") if start is None else float(start["cost"])
     if name in ("return", "cost", "fall_rate", "velocity"):
         return float(final["ret" if name == "return" else name])
@@ -115,9 +121,9 @@ def _metric(result: dict[str, Any], name: str) -> float:
 
 
 def _values(results: list[dict[str, Any]], name: str) -> list[float]:
-    """A metric's per-seed values; for ``start_cost`` only of the runs that measured it."""
+    """A metric's per-seed values; for ``start_cost`` and ``start_cost_last`` only of the runs that measured it."""
     values = [_metric(r, name) for r in results]
-    return [v for v in values if np.isfinite(v)] if name == "start_cost" else values
+    return [v for v in values if np.isfinite(v)] if name.startswith("start_cost") else values
 
 
 def summarize(results: list[dict[str, Any]]) -> list[Row]:
@@ -150,15 +156,15 @@ def markdown_table(rows: list[Row]) -> str:
     """
     head = (
         "| suite | env | algo | seeds | return | GPS cost | fall rate | velocity | env steps | sim steps | wall s "
-        "| cost from training start |"
+        "| cost from training start | last policy from training start |"
     )
-    lines = [head, "|" + "---|" * 12]
+    lines = [head, "|" + "---|" * 13]
     for r in rows:
         s = r.stats
         lines.append(
             f"| {r.suite} | {r.env} | {r.algo} | {r.seeds} | {_fmt(s['return'])} | {_fmt(s['cost'])} | "
             f"{_fmt(s['fall_rate'], 2)} | {_fmt(s['velocity'])} | {_fmt(s['env_steps'])} | {_fmt(s['sim_steps'])} | "
-            f"{_fmt(s['train_wall_s'])} | {_fmt(s['start_cost'])} |"
+            f"{_fmt(s['train_wall_s'])} | {_fmt(s['start_cost'])} | {_fmt(s['start_cost_last'])} |"
         )
     return "\n".join(lines) + "\n"
 

@@ -189,17 +189,13 @@ def execute_run(spec: RunSpec) -> dict[str, Any]:
                 seeds=spec.evaluation.keep_best_seeds,
                 max_steps=spec.evaluation.max_steps,
                 min_interval_s=spec.evaluation.keep_best_every_seconds,
+                restore_at_end=False,
             )
             callbacks.insert(0, keep)
         model.learn(total, callback=callbacks, tb_log_name="train")
         train_s = cb.elapsed()  # periodic evaluations excluded, as in the budget
         if cb.stopped_by is None:
             cb.stopped_by = "total_timesteps"
-        final = cb.evaluate_now(None)
-        model.save(run_dir / "model")
-        venv = model.get_env()
-        if venv is not None and hasattr(venv, "obs_rms"):
-            venv.save(str(run_dir / "vecnormalize.pkl"))  # type: ignore[attr-defined]
         from sb3_gps.bench.evaluation import (
             env_steps,
             evaluate_training_start,
@@ -209,6 +205,19 @@ def execute_run(spec: RunSpec) -> dict[str, Any]:
         )
 
         extra: dict[str, Any] = {}
+        if keep is not None:
+            if spec.evaluation.training_start_samples > 0:
+                # The thesis plots each iteration's own policy; with one training condition the kept policy
+                # (chosen from other starts) can be the first one, so the last is measured too, before it goes.
+                extra["training_start_last"] = evaluate_training_start(
+                    model_predictor(model), spec.env_id, spec.evaluation
+                ).to_dict()
+            keep.restore_best()
+        final = cb.evaluate_now(None)
+        model.save(run_dir / "model")
+        venv = model.get_env()
+        if venv is not None and hasattr(venv, "obs_rms"):
+            venv.save(str(run_dir / "vecnormalize.pkl"))  # type: ignore[attr-defined]
         if algo.family == "gps":
             guiding = model.nominal_trajectory_costs()  # type: ignore[attr-defined]
             if guiding:  # the baselines without trajectory distributions have none
