@@ -224,10 +224,11 @@ class DistributionMatchingGPS(GuidedPolicySearch):
         The sample and policy rollouts add the motor noise to every commanded action, so states are spread by
         it as much as by q_i's own action noise (on the thesis swimmer, motor noise of std 0.1 against a median
         q_i action std of 0.12); marginals without it are narrower than the states the policy meets. Measured on
-        the thesis swimmer (README, fig5.5): with it, VariationalGPS' policy tracked q_i where it had not;
-        ConstrainedGPS with 50 hidden units did worse with it (held-out 747 and 396 against 282 and 289), as its
-        policy then fits q_i's linear feedback over wider states. Noise on an action that the simulator clamps
-        at ``ctrlrange`` is partly clipped, so this overstates it there.
+        the thesis swimmer (README, fig5.5): in a probe with the bench's other VGPS settings, VariationalGPS'
+        policy tracked q_i with it and not without; ConstrainedGPS with 50 hidden units did worse with it
+        (held-out 747 and 396 against 282 and 289), its policy then fitting q_i's linear feedback over wider
+        states. Noise on an action that the simulator clamps at ``ctrlrange`` is partly clipped, so this
+        overstates it there.
         """
         std = self._dyn().motor_noise_std
         if std is None or not self.marginals_with_motor_noise:
