@@ -8,6 +8,7 @@ import numpy as np
 import sb3_gps  # noqa: F401  (registers the thesis models)
 from sb3_gps.algos import ConstrainedGPS
 from sb3_gps.dynamics import MujocoDynamics
+from sb3_gps.trajopt.controller import LinearGaussianController
 
 THESIS = "sb3_gps/ThesisSwimmer-v0"
 STOCK = "Swimmer-v5"
@@ -101,8 +102,6 @@ def test_distribution_matching_marginals_include_the_motor_noise() -> None:
     """With ``marginals_with_motor_noise`` the training-state marginals carry the thesis'
     ``F_t = B_t diag(sigma_m^2) B_t^T`` on a noisy model (an independent recursion of §5.3.2's formula) and none
     on a stock env; without it (the default) none on either."""
-    from sb3_gps.trajopt.controller import LinearGaussianController
-
     kw = {"horizon": T, "n_conditions": 1, "n_threads": 1}
     rng = np.random.default_rng(4)
     for env_id, with_noise in ((THESIS, True), (STOCK, True), (THESIS, False)):

@@ -136,13 +136,10 @@ def _common(run: RunSpec, tensorboard_log: str | None) -> dict[str, Any]:
     }
 
 
-def _gps_builder(cls: type[ConstrainedGPS]) -> Builder:
-    def build(run: RunSpec, tensorboard_log: str | None) -> BaseAlgorithm:
-        return cls(
-            "MlpPolicy", run.env_id, n_training_states=run.gps.n_training_states, **_common(run, tensorboard_log)
-        )
-
-    return build
+def _build_cgps(run: RunSpec, tensorboard_log: str | None) -> BaseAlgorithm:
+    return ConstrainedGPS(
+        "MlpPolicy", run.env_id, n_training_states=run.gps.n_training_states, **_common(run, tensorboard_log)
+    )
 
 
 #: VariationalGPS' fixed policy action std in the benchmark, as a fraction of half the control range. The class'
@@ -164,6 +161,8 @@ def _build_vgps(run: RunSpec, tensorboard_log: str | None) -> BaseAlgorithm:
     # that its last iterations fit the policy at the final, least risk-seeking cost scale.
     cap = run.budget.max_iterations
     anneal = VGPS_ANNEAL_ITERATIONS if cap is None else min(VGPS_ANNEAL_ITERATIONS, max(cap // 2, 1))
+    common = _common(run, tensorboard_log)
+    common["policy_fit_iterations"] = max(run.gps.policy_fit_iterations, VGPS_POLICY_FIT_ITERATIONS)
     return VariationalGPS(
         "MlpPolicy",
         run.env_id,
@@ -171,10 +170,7 @@ def _build_vgps(run: RunSpec, tensorboard_log: str | None) -> BaseAlgorithm:
         policy_action_std=VGPS_POLICY_ACTION_STD,
         anneal_iterations=anneal,
         marginals_with_motor_noise=True,
-        **{
-            **_common(run, tensorboard_log),
-            "policy_fit_iterations": max(run.gps.policy_fit_iterations, VGPS_POLICY_FIT_ITERATIONS),
-        },
+        **common,
     )
 
 
@@ -325,7 +321,7 @@ def _build_mpcgps(run: RunSpec, tensorboard_log: str | None) -> BaseAlgorithm:
     return MPCGuidedGPS("MlpPolicy", run.env_id, **_common(run, tensorboard_log))
 
 
-register_algorithm(AlgoSpec("cgps", "gps", "ConstrainedGPS (thesis §5.4)", _gps_builder(ConstrainedGPS)))
+register_algorithm(AlgoSpec("cgps", "gps", "ConstrainedGPS (thesis §5.4)", _build_cgps))
 register_algorithm(
     AlgoSpec("mpcgps", "gps", "MPCGuidedGPS: DAgger on a replanning soft-iLQG teacher (§5.2 adaptive)", _build_mpcgps)
 )
