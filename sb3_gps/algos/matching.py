@@ -222,8 +222,9 @@ class DistributionMatchingGPS(GuidedPolicySearch):
         noise) ``None``.
 
         The sample and policy rollouts add the motor noise to every commanded action, so states are spread by
-        it as much as by q_i's own action noise (on the thesis swimmer, motor noise of std 0.1 against a median
-        q_i action std of 0.12); marginals without it are narrower than the states the policy meets. Measured on
+        it about as much as by q_i's own action noise (on the thesis swimmer, motor noise of std 0.05 per actuator
+        against a median q_i action std of 0.12 at the start, about 0.05 after VariationalGPS' E-step with the
+        bench's policy std); marginals without it are narrower than the states the policy meets. Measured on
         the thesis swimmer (README, fig5.5): in a probe with the bench's other VGPS settings, VariationalGPS'
         policy tracked q_i with it and not without; ConstrainedGPS with 50 hidden units did worse with it
         (held-out 747 and 396 against 282 and 289), its policy then fitting q_i's linear feedback over wider
