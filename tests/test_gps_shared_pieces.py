@@ -144,3 +144,41 @@ def test_matching_algorithms_name_their_training_states(cls, demos):
     model = cls("MlpPolicy", "Hopper-v5", horizon=T, demonstrations=demos, n_training_states=3, seed=0)
     model.learn(model.steps_per_iteration)
     assert [X.shape for X in model.training_states] == [(3, T, model.dynamics.nx)] * 2
+
+
+def test_policy_states_quantile_sets_where_the_policys_own_states_train_it(demos, monkeypatch):
+    with pytest.raises(ValueError, match="policy_states_quantile"):
+        ConstrainedGPS("MlpPolicy", "Hopper-v5", horizon=T, demonstrations=demos, policy_states_quantile=1.0)
+    gated = ConstrainedGPS("MlpPolicy", "Hopper-v5", horizon=T, demonstrations=demos, n_training_states=2, seed=0)
+    everywhere = ConstrainedGPS(
+        "MlpPolicy",
+        "Hopper-v5",
+        horizon=T,
+        demonstrations=demos,
+        n_training_states=2,
+        seed=0,
+        policy_states_quantile=None,
+    )
+    for model in (gated, everywhere):
+        model.learn(model.initial_steps + model.steps_per_iteration)
+    # A rollout on q_0's mean that jumps 10 (far outside S_t) in every state coordinate from step 7 on.
+    X = np.array(gated.controllers[0].X_ref)
+    X[7:] += 10.0
+    assert gated._steps_inside_marginal(0, X) == 7
+    everywhere.controllers[0], everywhere.state_covs[0] = gated.controllers[0], gated.state_covs[0]
+    assert everywhere._steps_inside_marginal(0, X) == T
+    X[12:] = np.nan
+    assert everywhere._steps_inside_marginal(0, X) == 12
+
+    # The next fit sees the marginal samples plus every step of each condition's own rollout.
+    seen = []
+    real = type(everywhere)._fit_policy_mean
+
+    def spy(self, obs, targets, weights):
+        seen.append(obs.shape[0])
+        return real(self, obs, targets, weights)
+
+    monkeypatch.setattr(type(everywhere), "_fit_policy_mean", spy)
+    everywhere._policy_step()
+    n_conditions = len(everywhere.conditions)
+    assert seen == [n_conditions * (everywhere.n_training_states + 1) * T]

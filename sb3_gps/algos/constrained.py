@@ -79,7 +79,9 @@ class ConstrainedGPS(DistributionMatchingGPS):
     :param clip_targets: clip the policy's targets (and the KL's q means) to the control bounds, where the
         simulator clamps actions anyway (default ``False``: it did not help on Hopper-v5, and the Swimmer-v5
         result in the notes was obtained without it).
-    :param kwargs: the shared settings of :class:`~sb3_gps.algos.base.GuidedPolicySearch` (``n_conditions``,
+    :param kwargs: the settings of :class:`~sb3_gps.algos.matching.DistributionMatchingGPS`
+        (``marginals_with_motor_noise``, ``policy_states_quantile``) and the shared settings of
+        :class:`~sb3_gps.algos.base.GuidedPolicySearch` (``n_conditions``,
         ``conditions``, ``horizon``, ``cost``, ``demonstrations``, ``policy_kwargs``, ``tensorboard_log``,
         ``verbose``, ``seed``, ...).
     :raises ValueError: on out-of-range settings.

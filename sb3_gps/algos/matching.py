@@ -21,9 +21,10 @@ Departures from the thesis shared by both algorithms, each for a stated reason:
 * The training states are drawn from the Laplace marginals ``N(X_t, S_t)`` rather than by rolling ``q_i``
   out on the simulator (:meth:`DistributionMatchingGPS._marginal_states`).
 * With ``train_on_policy_states``, the policy is also fitted at the states of its own latest deterministic
-  rollouts while they stay inside ``q_i``'s state marginal (99.9 % Mahalanobis region of ``S_t``), with
-  ``q_i``'s conditional mean as the target. The thesis trains on samples of q only; on Hopper-v5 that policy
-  drifts off the gait, at states q's samples never cover.
+  rollouts while they stay inside ``q_i``'s state marginal (by default its 99.9 % Mahalanobis region of
+  ``S_t``; ``policy_states_quantile=None`` uses every finite step, as DAgger would), with ``q_i``'s conditional
+  mean as the target. The thesis trains on samples of q only; on Hopper-v5 that policy drifts off the gait, at
+  states q's samples never cover.
 * Policy inputs are standardized with the first samples' observation mean and std (a fixed affine layer in
   the policy), which the thesis does not mention; L-BFGS on raw MuJoCo observations converges poorly.
 * With ``temperature=None`` the cost scale is chosen so that the initial distributions have a given
@@ -117,6 +118,11 @@ class DistributionMatchingGPS(GuidedPolicySearch):
         training states spread as the noisy rollouts do (default ``False``: the marginals of q_i's own action
         noise, which the thesis swimmer's ConstrainedGPS results were measured with; see
         :meth:`_motor_noise_cov`). No effect on an env without motor noise.
+    :param policy_states_quantile: with ``train_on_policy_states``, the chi-square quantile of q_i's state
+        marginal inside which the policy's own states are trained on (default 0.999): the rollout is cut at its
+        first step outside. ``None`` trains at every finite step of the rollout, with q_i's feedback law as
+        the target however far the state is from q_i's mean: on the thesis swimmer a 5-unit policy leaves the
+        marginal at step 1 and is otherwise never trained where it goes (README, fig5.5).
     :param kwargs: the shared settings of :class:`~sb3_gps.algos.base.GuidedPolicySearch` (``temperature``,
         ``initial_action_std``, ...).
     :raises ValueError: on out-of-range settings.
@@ -138,6 +144,7 @@ class DistributionMatchingGPS(GuidedPolicySearch):
         train_on_policy_states: bool = True,
         clip_targets: bool = False,
         marginals_with_motor_noise: bool = False,
+        policy_states_quantile: float | None = 0.999,
         **kwargs: Any,
     ) -> None:
         if "n_samples" in kwargs:
@@ -151,6 +158,8 @@ class DistributionMatchingGPS(GuidedPolicySearch):
             raise ValueError(
                 f"need trajopt_iterations >= 1 and policy_samples >= 0, got {trajopt_iterations}, {policy_samples}"
             )
+        if policy_states_quantile is not None and not 0.0 < policy_states_quantile < 1.0:
+            raise ValueError(f"policy_states_quantile must be in (0, 1) or None, got {policy_states_quantile}")
         self.n_training_states = int(n_training_states)
         self.trajopt_iterations = int(trajopt_iterations)
         self.policy_samples = int(policy_samples)
@@ -160,6 +169,7 @@ class DistributionMatchingGPS(GuidedPolicySearch):
         self.train_on_policy_states = bool(train_on_policy_states)
         self.clip_targets = bool(clip_targets)
         self.marginals_with_motor_noise = bool(marginals_with_motor_noise)
+        self.policy_states_quantile = None if policy_states_quantile is None else float(policy_states_quantile)
         super().__init__(policy, env, **kwargs)
 
     @property
@@ -245,18 +255,21 @@ class DistributionMatchingGPS(GuidedPolicySearch):
     def _steps_inside_marginal(self, i: int, X: Array) -> int:
         """How many leading steps of a policy rollout ``X[T + 1, nx]`` stay inside q_i's state marginal.
 
-        Inside means a squared Mahalanobis distance under ``S_t`` (plus a small floor) within the 99.9 %
-        chi-square quantile; the rollout is cut at the first step outside, where q_i's linear feedback stops
-        being a meaningful target.
+        Inside means a squared Mahalanobis distance under ``S_t`` (plus a small floor) within the
+        :attr:`policy_states_quantile` chi-square quantile; the rollout is cut at the first step outside, where
+        q_i's linear feedback stops being a meaningful target. With ``policy_states_quantile=None``, every
+        leading finite step counts.
         """
         dyn, q, T = self._dyn(), self.controllers[i], self.horizon
         if not np.all(np.isfinite(X[:T])):
             finite = np.all(np.isfinite(X[:T]), axis=1)
             T = int(np.argmin(finite)) if not finite.all() else T
+        if self.policy_states_quantile is None:
+            return T
         dx = dyn.state_diff(q.X_ref[:T], X[:T])
         S = self.state_covs[i][:T] + 1e-8 * np.eye(dyn.ndx)
         m2 = np.einsum("ti,ti->t", dx, np.linalg.solve(S, dx[..., None])[..., 0])
-        outside = np.flatnonzero(m2 > chi2.ppf(0.999, dyn.ndx))
+        outside = np.flatnonzero(m2 > chi2.ppf(self.policy_states_quantile, dyn.ndx))
         return int(outside[0]) if outside.size else T
 
     def _policy_targets(self, i: int, Xs: Array, steps: int | None = None) -> tuple[Array, Array]:

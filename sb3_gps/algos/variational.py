@@ -80,7 +80,9 @@ class VariationalGPS(DistributionMatchingGPS):
     :param train_on_policy_states: also fit the policy at the states of its own latest rollouts, while they
         stay inside q_i's state marginal (default ``True``; see :mod:`sb3_gps.algos.matching`).
     :param clip_targets: clip the policy's targets to the control bounds (default ``False``).
-    :param kwargs: the shared settings of :class:`~sb3_gps.algos.base.GuidedPolicySearch` (``n_conditions``,
+    :param kwargs: the settings of :class:`~sb3_gps.algos.matching.DistributionMatchingGPS`
+        (``marginals_with_motor_noise``, ``policy_states_quantile``) and the shared settings of
+        :class:`~sb3_gps.algos.base.GuidedPolicySearch` (``n_conditions``,
         ``conditions``, ``horizon``, ``cost``, ``demonstrations``, ``policy_kwargs``, ``tensorboard_log``,
         ``verbose``, ``seed``, ...).
     :raises ValueError: on out-of-range settings.
