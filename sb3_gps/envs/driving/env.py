@@ -35,9 +35,10 @@ from sb3_gps.envs.driving.styles import sample_initial_states
 from sb3_gps.envs.reset import initial_state
 from sb3_gps.ioc import Feature, LinearFeatureCost
 
-DEFAULT_COST_WEIGHTS = np.array([0.0, 1.0, 0.5, 10.0, 5.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.1, 0.1])
+DEFAULT_COST_WEIGHTS = np.array([0.0, 1.0, 0.5, 10.0, 5.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.1, 0.1])
 """Weights of :meth:`DrivingEnv.default_cost` on ``[speed, speed^2, lane, off road, car, behind, front,
-far behind, far front, side, heading^2, gas^2, steer^2]`` (speed normalized around 33 m/s by 10 m/s)."""
+far behind, far front, side, broad behind, broad front, heading^2, gas^2, steer^2]`` (speed normalized around
+33 m/s by 10 m/s)."""
 
 
 class DrivingEnv(gym.Env[Array, Array]):

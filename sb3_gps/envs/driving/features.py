@@ -342,9 +342,17 @@ DEFAULT_ZONES: tuple[Zone, ...] = (
     Zone("far behind", -5.0 * L, 0.0, 8.0, 1.5),
     Zone("far front", 5.0 * L, 0.0, 8.0, 1.5),
     Zone("side", 0.0, 4.0, 6.0, 1.2, mirror=True),
+    Zone("broad behind", -6.0 * L, 0.0, 20.0, 1.5),
+    Zone("broad front", 6.0 * L, 0.0, 20.0, 1.5),
 )
 """Default zones of :class:`CarGaussians` (car length ``L = 5`` m, lane width 4 m): the car itself, two car
-lengths behind and in front, five car lengths behind and in front (wider), and the neighbouring lanes."""
+lengths behind and in front, five car lengths behind and in front (wider), the neighbouring lanes, and broad
+zones (20 m standard deviation) six car lengths behind and in front.
+
+The broad zones are what lets a cost prefer staying behind a car to passing it, a choice between paths far
+apart that the narrow zones cannot express: without them the linear IOC of the tailgater's 16 training demos,
+planned from those demos' own starts, spends 14.8 s in front of cars against the demos' 8.4 s; with them 7.6 s
+(README, driving)."""
 
 
 class CarGaussians(_StateFeature):
@@ -409,7 +417,7 @@ def driving_state_features(scenario: Scenario, v_ref: float = 30.0, v_scale: flo
     :param scenario: the traffic and road.
     :param v_ref: reference speed of :class:`SpeedFeatures` [m/s].
     :param v_scale: its scale [m/s].
-    :return: the feature blocks (``2 + 1 + 1 + 6 + 1 = 11`` scalar features with the default zones).
+    :return: the feature blocks (``2 + 1 + 1 + 8 + 1 = 13`` scalar features with the default zones).
     """
     centers = scenario.lane_centers
     return [
