@@ -20,6 +20,8 @@ train on the env too; the last step also subtracts the final-state term. Episode
 
 from __future__ import annotations
 
+from collections.abc import Mapping
+from types import MappingProxyType
 from typing import Any
 
 import gymnasium as gym
@@ -35,10 +37,12 @@ from sb3_gps.envs.driving.styles import sample_initial_states
 from sb3_gps.envs.reset import initial_state
 from sb3_gps.ioc import Feature, LinearFeatureCost
 
-DEFAULT_COST_WEIGHTS = np.array([0.0, 1.0, 0.5, 10.0, 5.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.1, 0.1])
-"""Weights of :meth:`DrivingEnv.default_cost` on ``[speed, speed^2, lane, off road, car, behind, front,
-far behind, far front, side, broad behind, broad front, heading^2, gas^2, steer^2]`` (speed normalized around
-33 m/s by 10 m/s)."""
+DEFAULT_COST_WEIGHTS: Mapping[str, float] = MappingProxyType(
+    {"speed^2": 1.0, "lane deviation": 0.5, "off road": 10.0, "car": 5.0, "u0^2": 0.1, "u1^2": 0.1}
+)
+"""Weights of :meth:`DrivingEnv.default_cost` by feature label (speed normalized around 33 m/s by 10 m/s; ``u0``
+is the gas, ``u1`` the steering); every other feature weighs 0. Keyed by label, so that a change to the feature
+set (e.g. the car zones) cannot shift them onto other features."""
 
 
 class DrivingEnv(gym.Env[Array, Array]):
@@ -106,7 +110,9 @@ class DrivingEnv(gym.Env[Array, Array]):
         """
         feats = driving_state_features(self.scenario)
         feats[0] = SpeedFeatures(v_ref=33.0, v_scale=10.0)
-        return LinearFeatureCost([*feats, *driving_action_features()], DEFAULT_COST_WEIGHTS)
+        blocks = [*feats, *driving_action_features()]
+        weights = [DEFAULT_COST_WEIGHTS.get(label, 0.0) for block in blocks for label in block.labels]
+        return LinearFeatureCost(blocks, weights)
 
     @property
     def state(self) -> Array:
