@@ -119,6 +119,38 @@ def test_vs_ppo_suites_use_zoo_hyperparameters():
     assert model.policy.log_std.detach().numpy() == pytest.approx(-2.0)
 
 
+def test_results_record_the_settings_the_builders_gave_the_models():
+    """``result.json``'s ``hyperparameters``: what the registry's builders override is there, as built."""
+    from sb3_gps.bench.hyperparameters import constructor_settings, jsonable
+    from sb3_gps.bench.registry import VGPS_POLICY_ACTION_STD, VGPS_POLICY_FIT_ITERATIONS
+    from sb3_gps.bench.zoo import PPO_ZOO
+
+    ppo_run = plan_runs(SUITES["vs-ppo"], Path("/tmp/unused"), envs=["Hopper-v5"], algos=["ppo"])[0]
+    ppo = constructor_settings(ALGORITHMS["ppo"].build(ppo_run, None))
+    h = PPO_ZOO["Hopper-v5"]
+    assert ppo["class"] == "stable_baselines3.ppo.ppo.PPO"
+    assert (ppo["n_steps"], ppo["batch_size"], ppo["gamma"], ppo["ent_coef"]) == (
+        h.n_steps,
+        h.batch_size,
+        h.gamma,
+        h.ent_coef,
+    )
+    assert ppo["policy_kwargs"]["activation_fn"] == "torch.nn.modules.activation.ReLU"
+    assert "ConstantSchedule(val=0.2)" in ppo["clip_range"]  # SB3 turned it into a schedule; its repr says which
+    assert not {"env", "policy", "tensorboard_log", "verbose"} & set(ppo)
+    vgps_run = plan_runs(SUITES["fig5.5"], Path("/tmp/unused"), envs=["sb3_gps/ThesisSwimmer-v0"], algos=["vgps"])[0]
+    vgps = constructor_settings(ALGORITHMS["vgps"].build(vgps_run, None))
+    assert vgps["class"] == "sb3_gps.algos.variational.VariationalGPS"
+    assert vgps["policy_action_std"] == VGPS_POLICY_ACTION_STD  # the class default is None (fitted)
+    assert vgps["policy_fit_iterations"] == max(vgps_run.gps.policy_fit_iterations, VGPS_POLICY_FIT_ITERATIONS)
+    assert vgps["marginals_with_motor_noise"] is True
+    assert vgps["policy_kwargs"]["net_arch"] == list(vgps_run.gps.hidden)
+    assert json.loads(json.dumps(ppo)) == ppo and json.loads(json.dumps(vgps)) == vgps
+    assert jsonable({1: (np.float32(0.5), np.arange(3), np.zeros((10, 10)), Path("a/b"))}) == {
+        "1": [0.5, [0, 1, 2], "array of shape [10, 10]", "a/b"]
+    }
+
+
 def test_train_on_gps_cost_runs_get_their_own_directories_and_reward(tmp_path, caplog):
     specs = plan_runs(SUITES["vs-ppo"], tmp_path, envs=["Swimmer-v5"], algos=["cgps", "ppo"], train_on_gps_cost=True)
     assert [s.key for s in specs] == ["vs-ppo/Swimmer-v5/cgps/seed0", "vs-ppo/Swimmer-v5/ppo-gpscost/seed0"]
@@ -233,6 +265,7 @@ def test_run_writes_tensorboard_and_resumes_without_rerunning(tmp_path, capsys):
     spec = plan_runs(SUITES["test-ppo"], out)[0]
     res = load_result(spec)
     assert res is not None and res["stopped_by"] == "sim_steps"
+    assert res["hyperparameters"]["class"] == "stable_baselines3.ppo.ppo.PPO"
     assert res["env_steps"] == res["sim_steps"] == 9000  # 4 envs: 2 rollouts of 4096, then 202 vec steps
     # periodic evaluations at the ends of the rollouts (>= 1000 env steps apart), then the final one on both seeds
     hist = res["history"]

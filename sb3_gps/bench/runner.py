@@ -26,6 +26,7 @@ from typing import Any
 import numpy as np
 
 from sb3_gps.bench.config import Budget, RunSpec
+from sb3_gps.bench.hyperparameters import constructor_settings
 from sb3_gps.bench.registry import ALGORITHMS, Suite
 
 logger = logging.getLogger(__name__)
@@ -145,7 +146,8 @@ def execute_run(spec: RunSpec) -> dict[str, Any]:
 
     Writes under :attr:`RunSpec.run_dir`: ``tb/`` (TensorBoard: the evaluation curves, see
     :mod:`sb3_gps.bench.callbacks`, and the algorithm's own logs), ``model.zip`` (and ``vecnormalize.pkl``
-    for normalized SB3 baselines) and, last and atomically, ``result.json``.
+    for normalized SB3 baselines) and, last and atomically, ``result.json`` (with the model's constructor
+    settings under ``hyperparameters``, :func:`~sb3_gps.bench.hyperparameters.constructor_settings`).
 
     :param spec: the run.
     :return: the result (with ``"skipped": True`` when it had finished before).
@@ -175,6 +177,7 @@ def execute_run(spec: RunSpec) -> dict[str, Any]:
     writers = EvalWriters(run_dir / "tb")
     try:
         model = algo.build(spec, str(run_dir / "tb"))
+        hyperparameters = constructor_settings(model)
         cb = BenchCallback(
             spec.env_id, spec.budget, spec.evaluation, writers, start, progress=spec.progress, description=spec.key
         )
@@ -230,6 +233,7 @@ def execute_run(spec: RunSpec) -> dict[str, Any]:
         result = {
             "version": RESULT_VERSION,
             "spec": _spec_dict(spec),
+            "hyperparameters": hyperparameters,
             "family": algo.family,
             "stopped_by": cb.stopped_by,
             "train_wall_s": train_s,
