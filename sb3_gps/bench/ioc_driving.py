@@ -69,7 +69,7 @@ from sb3_gps.envs.driving import (
     within_tolerance,
 )
 from sb3_gps.ioc import IOCOptimizationError, LocalIOC
-from sb3_gps.ioc.gp import INDUCING_SELECTIONS
+from sb3_gps.ioc.gp import DEFAULT_INDUCING_SELECTION, INDUCING_SELECTIONS
 
 logger = logging.getLogger(__name__)
 
@@ -155,7 +155,7 @@ def make_learner(
     warm_start: Array | None = None,
     output_scale: float = 1.0,
     gp_noise: float = GP_NOISE,
-    inducing_selection: str = "even",
+    inducing_selection: str = DEFAULT_INDUCING_SELECTION,
 ) -> LocalIOC:
     """The local IOC learner of one cost model.
 
@@ -271,7 +271,7 @@ def select_gp_noise(
     folds: int,
     quick: bool = False,
     base: LinearBase | None = None,
-    inducing_selection: str = "even",
+    inducing_selection: str = DEFAULT_INDUCING_SELECTION,
 ) -> tuple[float, list[dict[str, Any]]]:
     """The GP's input noise ``s2`` by cross-validation on the training demos (the holdout is not looked at).
 
@@ -817,7 +817,7 @@ def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.Argu
     p.add_argument(
         "--gp-inducing",
         choices=INDUCING_SELECTIONS,
-        default="even",
+        default=DEFAULT_INDUCING_SELECTION,
         help="GP inducing points: evenly spaced in time, or farthest-point sampling in the GP inputs",
     )
     p.add_argument("--no-gif", action="store_true", help="skip the GIFs")

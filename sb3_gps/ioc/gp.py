@@ -106,9 +106,11 @@ def _feature_space_derivatives(kalpha: Array, diff: Array, lam: Array) -> tuple[
 
 INDUCING_SELECTIONS = ("even", "farthest")
 """The ways :func:`select_inducing` chooses inducing points among the demo steps."""
+DEFAULT_INDUCING_SELECTION = "even"
+"""The default of every ``inducing_selection`` parameter (:func:`select_inducing`)."""
 
 
-def select_inducing(points: ArrayLike, count: int, selection: str = "even") -> NDArray[np.intp]:
+def select_inducing(points: ArrayLike, count: int, selection: str = DEFAULT_INDUCING_SELECTION) -> NDArray[np.intp]:
     """Indices of at most ``count`` inducing points among the demo steps' GP inputs (thesis §4.5: points on the paths).
 
     ``"even"`` takes every ``len / count``-th step in order. On a task where the informative states are rare
@@ -361,7 +363,7 @@ class GPLikelihood:
         noise: float = 0.1,
         output_scale: float = 1.0,
         relative_noise: bool = False,
-        inducing_selection: str = "even",
+        inducing_selection: str = DEFAULT_INDUCING_SELECTION,
     ) -> None:
         gp_feats, lin_feats = list(gp_features), list(linear_features)
         if not gp_feats or not lin_feats:

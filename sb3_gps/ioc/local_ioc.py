@@ -37,7 +37,7 @@ from scipy.optimize import minimize
 from sb3_gps.costs.base import Array, check_trajectory
 from sb3_gps.dynamics.base import Dynamics
 from sb3_gps.ioc.features import BaseFeature, Feature, FeatureDerivatives, feature_labels
-from sb3_gps.ioc.gp import INDUCING_SELECTIONS, GPCost, GPLikelihood, GPParams
+from sb3_gps.ioc.gp import DEFAULT_INDUCING_SELECTION, INDUCING_SELECTIONS, GPCost, GPLikelihood, GPParams
 from sb3_gps.ioc.likelihood import validate_demos
 from sb3_gps.ioc.linear import LinearFeatureCost, LinearLikelihood
 
@@ -265,7 +265,7 @@ class LocalIOC:
         gp_output_scale: float = 1.0,
         gp_relative_noise: bool = False,
         gp_fixed_linear: bool = False,
-        gp_inducing_selection: str = "even",
+        gp_inducing_selection: str = DEFAULT_INDUCING_SELECTION,
     ) -> None:
         if cost_model not in ("linear", "gp"):
             raise ValueError(f"unknown cost_model {cost_model!r}; available: 'linear', 'gp'")
