@@ -64,10 +64,10 @@ def constructor_settings(model: object) -> dict[str, Any]:
     :return: ``{"class": "module.Class", parameter: value, ...}``.
     """
     cls = type(model)
-    settings: dict[str, Any] = {"class": f"{cls.__module__}.{cls.__qualname__}"}
+    settings: dict[str, Any] = {"class": jsonable(cls)}
     # A subclass passes its base classes' parameters on through **kwargs, so every __init__ of the MRO counts.
     for klass in cls.__mro__:
-        if "__init__" not in vars(klass) or klass is object:
+        if "__init__" not in vars(klass):
             continue
         for name, param in inspect.signature(vars(klass)["__init__"]).parameters.items():
             if name in settings or name in SKIPPED_PARAMETERS:
