@@ -78,6 +78,33 @@ def test_fused_density_and_objective_equal_their_definitions(trained):
     assert float(model._objective(pol, active, w_r).detach()) == pytest.approx(expected, rel=1e-10)
 
 
+def test_guiding_samples_keep_their_unclipped_draws_and_every_sample_is_costed_as_applied(trained):
+    model = trained
+    dyn = model._dyn()
+    lo, hi = dyn.control_bounds
+    outside = 0
+    for s in model.sample_sets:
+        # The costs are those of the applied (clipped) actions, for guiding and policy samples alike.
+        np.testing.assert_allclose(s.cost, model.step_costs(s.X, np.clip(s.U, lo, hi)), rtol=1e-12)
+        for i in np.flatnonzero(s.guiding):
+            outside += int(np.sum((s.U[i] < lo) | (s.U[i] > hi)))
+            # They are the draws behind the trajectory: the simulator, which clamps, replays it from them.
+            np.testing.assert_allclose(dyn.rollout(s.X[i, 0], s.U[i]), s.X[i], atol=1e-8)
+    # Guiding samples keep their controllers' draws (the applied actions never leave the range), and some draws
+    # lie beyond it here, so the checks above see the clipping.
+    assert outside > 0
+    # The draws are the controller's Gaussian ones: the same generator state gives the same noise.
+    q, x0 = model.controllers[0], model.conditions[0]
+    state = model.rng.bit_generator.state
+    X, applied = model._sample(q, x0, 2)
+    model.rng.bit_generator.state = state
+    X2, draws = model._sample(q, x0, 2, unclipped=True)
+    np.testing.assert_array_equal(X2, X)
+    np.testing.assert_allclose(np.clip(draws, lo, hi), applied, rtol=1e-12, atol=1e-14)
+    model.rng.bit_generator.state = state
+    np.testing.assert_allclose(draws, q.trajectory_unclipped_actions(X, q.sample_noise(model.rng, (2,))), rtol=1e-12)
+
+
 def test_objective_gradient_equals_finite_differences(trained):
     model = trained
     active = model._active_sets(model.best_theta)

@@ -361,6 +361,27 @@ def test_controller_log_prob_sampling_and_arrays() -> None:
 
 
 # ---------------------------------------------------------------------------------------------- nonlinear
+def test_unclipped_actions_are_the_draws_that_act_clipped() -> None:
+    rng = np.random.default_rng(6)
+    T, n, m = 5, 3, 2
+    X_ref = rng.standard_normal((T + 1, n))
+    U_ref = 2.0 * rng.standard_normal((T, m))  # far beyond the bounds at some steps
+    K = rng.standard_normal((T, m, n))
+    L = np.tril(rng.standard_normal((T, m, m)))
+    L[:, np.arange(m), np.arange(m)] = 0.5 + np.abs(L[:, np.arange(m), np.arange(m)])
+    bounded = LinearGaussianController(X_ref, U_ref, K, None, L, control_bounds=(-np.ones(m), np.ones(m)))
+    free = LinearGaussianController(X_ref, U_ref, K, None, L)
+    X = rng.standard_normal((4, T + 1, n))
+    noise = rng.standard_normal((4, T, m))
+    draws = bounded.trajectory_unclipped_actions(X, noise)
+    for t in range(T):
+        np.testing.assert_allclose(draws[:, t], free.act(t, X[:, t], noise[:, t]), rtol=1e-12)
+        np.testing.assert_allclose(np.clip(draws[:, t], -1.0, 1.0), bounded.act(t, X[:, t], noise[:, t]), rtol=1e-12)
+    assert np.any(np.abs(draws) > 1.0)
+    with pytest.raises(ValueError, match="noise must have shape"):
+        bounded.trajectory_unclipped_actions(X, noise[:, :-1])
+
+
 def test_pendulum_swing_up() -> None:
     dyn = PendulumDynamics()
     res = ILQG(dyn, pendulum_cost()).solve(np.zeros(2), np.zeros((100, 1)), max_iter=200)

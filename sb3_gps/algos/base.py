@@ -400,14 +400,27 @@ class GuidedPolicySearch(BaseAlgorithm):
         return mean, mean_and_jacobian
 
     # ------------------------------------------------------------------ sampling
-    def _sample(self, controller: LinearGaussianController, x0: Array, n: int) -> tuple[Array, Array]:
+    def _sample(
+        self, controller: LinearGaussianController, x0: Array, n: int, unclipped: bool = False
+    ) -> tuple[Array, Array]:
         """``n`` rollouts of a trajectory distribution on the true dynamics (counted in ``num_timesteps``), with
-        the env's motor noise if it has any (:meth:`~sb3_gps.dynamics.mujoco.MujocoDynamics.draw_motor_noise`)."""
+        the env's motor noise if it has any (:meth:`~sb3_gps.dynamics.mujoco.MujocoDynamics.draw_motor_noise`).
+
+        :param controller: the distribution.
+        :param x0: the start ``[nx]``.
+        :param n: number of rollouts.
+        :param unclipped: return the Gaussian's draws before the controller clipped them to the control range
+            (:meth:`~sb3_gps.trajopt.controller.LinearGaussianController.trajectory_unclipped_actions`), the
+            actions at which densities of the samples are exact, instead of the applied actions.
+        :return: states ``[n, T + 1, nx]`` and actions ``[n, T, nu]``.
+        """
         dyn = self._dyn()
         noise = controller.sample_noise(self.rng, (n,))
         motor = dyn.draw_motor_noise(self.rng, n, self.horizon)
         X, U = dyn.rollout_feedback(np.broadcast_to(x0, (n, x0.shape[0])).copy(), controller, noise, motor_noise=motor)
         self._pending_steps += n * self.horizon
+        if unclipped:
+            U = controller.trajectory_unclipped_actions(X, noise)
         return np.asarray(X), np.asarray(U)
 
     def rollout_policy(self, deterministic: bool = True) -> tuple[Array, Array]:

@@ -44,10 +44,14 @@ supervised initialization", is ``guided=False, pretraining="guiding"``.
 
 Departures, each for a stated reason:
 
-* Sample actions are stored as applied (the controllers clip them to the control range); every sampling
-  distribution and the policy evaluate those same actions under their unclipped Gaussians. The clipped
-  mass is then misattributed identically in numerator and denominator, instead of the ratio mixing a
-  density with a point mass.
+* The weights are importance weights of the *unclipped* Gaussian draws: a guiding sample stores the draw of
+  its controller before the clipping to the control range, as a policy sample stores its policy's draw
+  (the simulator clamps both), and every sampling distribution and the policy evaluate those draws under
+  their Gaussians. The trajectory is a function of the draws, so the weights are exact. (Evaluating the
+  *clipped* actions instead, as before 2026-12-22, gave a guiding controller whose mean lies beyond a bound
+  almost no density there and the policy fitted to them an ordinary one: the guiding samples' log weights
+  came out hundreds to tens of thousands of nats too high, and ISGPS stalled at its pretrained policy.)
+  Every sample is costed on its applied, clipped actions.
 * The stored sample set is capped (``max_stored_samples`` per condition, lowest weights under
   ``pi_theta*`` dropped first, guiding samples never), and a sampling distribution with no samples left is
   forgotten, so memory stays flat over a long run; the thesis does not say how large its set grew.
@@ -316,9 +320,13 @@ class ISGPS(GuidedPolicySearch):
         return sampler.step_log_probs(X, U, obs, self.policy)
 
     def _add_samples(self, c: int, sampler: Sampler, X: Array, U: Array, guiding: bool) -> int:
-        """Add trajectories drawn from ``sampler`` to condition ``c``'s set; non-finite ones are dropped."""
+        """Add trajectories drawn from ``sampler`` to condition ``c``'s set; non-finite ones are dropped.
+
+        ``U`` are the sampler's unclipped draws (module docstring): stored for the densities, and costed as
+        the simulator applied them, clipped to the control range.
+        """
         ok = np.all(np.isfinite(X), axis=(1, 2)) & np.all(np.isfinite(U), axis=(1, 2))
-        cost = self.step_costs(X[ok], U[ok]) if ok.any() else np.zeros((0, self.horizon))
+        cost = self.step_costs(X[ok], self._applied(U[ok])) if ok.any() else np.zeros((0, self.horizon))
         ok_idx = np.flatnonzero(ok)
         finite_cost = np.all(np.isfinite(cost), axis=1)
         keep = ok_idx[finite_cost]
@@ -343,6 +351,11 @@ class ISGPS(GuidedPolicySearch):
         s.source = np.concatenate([s.source, np.full(X.shape[0], j_new)])
         s.guiding = np.concatenate([s.guiding, np.full(X.shape[0], guiding)])
         return int(keep.size)
+
+    def _applied(self, U: Array) -> Array:
+        """Actions as the simulator applies them: clipped to the dynamics' control range, if it has one."""
+        bounds = self._dyn().control_bounds
+        return U if bounds is None else np.clip(U, bounds[0], bounds[1])
 
     def _empty_set(self, obs_dim: int) -> SampleSet:
         dyn, T = self._dyn(), self.horizon
@@ -516,7 +529,7 @@ class ISGPS(GuidedPolicySearch):
         obs_dim = int(np.prod(self.observation_space.shape or (1,)))
         self.sample_sets = [self._empty_set(obs_dim) for _ in self.conditions]
         for c, (q, x0) in enumerate(zip(self.controllers, self.conditions, strict=True)):
-            X, U = self._sample(q, x0, self.n_samples)
+            X, U = self._sample(q, x0, self.n_samples, unclipped=True)
             self._add_samples(c, GuidingSampler(q), X, U, guiding=True)
         guiding_X = np.concatenate([s.X[s.guiding] for s in self.sample_sets])
         self._set_input_normalization(guiding_X[:, : self.horizon])
@@ -562,7 +575,7 @@ class ISGPS(GuidedPolicySearch):
                     logger.warning("ISGPS: no adaptive guiding distribution for condition %d; kept the old one", c)
                     continue
                 self.controllers[c] = res.controller
-                X, U = self._sample(res.controller, x0, self.adaptive_samples)
+                X, U = self._sample(res.controller, x0, self.adaptive_samples, unclipped=True)
                 self._add_samples(c, GuidingSampler(res.controller), X, U, guiding=True)
         finally:
             pol.set_from_numpy(self.best_theta if self.best_theta is not None else theta)

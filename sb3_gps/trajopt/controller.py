@@ -375,6 +375,22 @@ class LinearGaussianController:
         dx = self._deviation(self._X_ref[:n], Xa[..., :n, :])
         return self._U_ref[:n] + self._k[:n] + np.einsum("tij,...tj->...ti", self._K[:n], dx)
 
+    def trajectory_unclipped_actions(self, X: ArrayLike, noise: ArrayLike) -> Array:
+        """The Gaussian draws behind a rollout, before :meth:`act` clipped them: ``mean + chol[t] @ noise[t]``.
+
+        Densities of sampled trajectories (importance weights) must be evaluated at these draws: at a clipped
+        action the Gaussian density is that of the bound, not of the point mass the clipping put there.
+
+        :param X: the rollout's states ``[..., T + 1, nx]`` (or ``[..., T, nx]``).
+        :param noise: the standard-normal noise it was driven with ``[..., T, nu]``.
+        :return: actions ``[..., T, nu]``; where no clipping happened they equal the applied ones.
+        :raises ValueError: on wrong shapes.
+        """
+        noise_arr = np.asarray(noise, dtype=np.float64)
+        if noise_arr.ndim < 2 or noise_arr.shape[-2:] != (self._T, self._nu):
+            raise ValueError(f"noise must have shape [..., T={self._T}, nu={self._nu}], got {noise_arr.shape}")
+        return self.trajectory_mean(X) + np.einsum("tij,...tj->...ti", self._chol, noise_arr)
+
     def trajectory_log_prob(self, X: ArrayLike, U: ArrayLike) -> Array:
         """Per-step action log-densities along whole trajectories (unclipped Gaussian).
 
