@@ -47,11 +47,12 @@ Departures, each for a stated reason:
 * The weights are importance weights of the *unclipped* Gaussian draws: a guiding sample stores the draw of
   its controller before the clipping to the control range, as a policy sample stores its policy's draw
   (the simulator clamps both), and every sampling distribution and the policy evaluate those draws under
-  their Gaussians. The trajectory is a function of the draws, so the weights are exact. (Evaluating the
-  *clipped* actions instead, as before 2026-12-22, gave a guiding controller whose mean lies beyond a bound
-  almost no density there and the policy fitted to them an ordinary one: the guiding samples' log weights
-  came out hundreds to tens of thousands of nats too high, and ISGPS stalled at its pretrained policy.)
-  Every sample is costed on its applied, clipped actions.
+  their Gaussians. The trajectory is a function of the draws, so the weights are exact. (Before 2026-12-22
+  the *clipped* actions were evaluated: where a guiding controller's mean lies beyond a bound its density at
+  the bound is almost zero while the policy fitted to the clipped values gives them an ordinary one, so the
+  guiding samples' log weights came out hundreds to tens of thousands of nats too high, and ISGPS stalled at
+  its pretrained policy. Models saved before then resume with the clipped actions they stored.) Every
+  sample is costed on its applied, clipped actions.
 * The stored sample set is capped (``max_stored_samples`` per condition, lowest weights under
   ``pi_theta*`` dropped first, guiding samples never), and a sampling distribution with no samples left is
   forgotten, so memory stays flat over a long run; the thesis does not say how large its set grew.
