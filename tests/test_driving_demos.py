@@ -13,13 +13,16 @@ from sb3_gps.envs.driving import (
     DemoFileError,
     DrivingDemos,
     DrivingDynamics,
+    PathSearch,
     PathStats,
     Scenario,
     StyleCost,
     StyleDemonstrator,
     TrajectoryLike,
     classify_style,
+    heuristic_inits,
     path_stats,
+    plan_path,
     sample_initial_states,
     tolerance_ratios,
     within_tolerance,
@@ -99,7 +102,7 @@ def test_foreign_and_damaged_files_are_rejected(tmp_path: Path) -> None:
 
 def test_demonstrator_is_locally_optimal_and_noisy() -> None:
     sc = Scenario(3, 4.0, (CarSpec(1, 40.0, 25.0),))
-    dem = StyleDemonstrator("evasive", sc, noise_std=0.02, max_iter=50)
+    dem = StyleDemonstrator("evasive", sc, noise_std=0.02, search=PathSearch((0.0,), max_iter=50))
     x0 = np.array([[0.0, 4.0, 0.0, 30.0, 0.0, 0.0]])
     ((X, U),) = dem.demonstrate(x0, 40, np.random.default_rng(0))
     assert X.shape == (41, 6) and U.shape == (40, 2)
@@ -112,6 +115,43 @@ def test_demonstrator_is_locally_optimal_and_noisy() -> None:
     # Noise makes two demonstrations from the same state differ.
     ((X2, _),) = dem.demonstrate(x0, 40, np.random.default_rng(1))
     assert np.max(np.abs(X2 - X)) > 1e-3
+
+
+def test_heuristic_inits_track_every_lane_at_every_speed() -> None:
+    sc = Scenario(3, 4.0, (CarSpec(1, 60.0, 25.0),))
+    dyn = DrivingDynamics()
+    x0 = np.array([0.0, 4.0, 0.0, 30.0, 0.0, 0.0])
+    inits = heuristic_inits(dyn, sc, x0, 120, (-4.0, 0.0, 4.0))
+    assert len(inits) == 1 + 3 * 3 and not np.any(inits[0])
+    for k, dv in enumerate((-4.0, 0.0, 4.0)):
+        for j, y in enumerate(sc.lane_centers):
+            X = dyn.rollout(x0, inits[1 + 3 * k + j])
+            assert X[-1, 1] == pytest.approx(y, abs=0.5) and X[-1, 3] == pytest.approx(30.0 + dv, abs=0.5)
+
+
+def test_plan_path_is_the_best_ilqg_solve_over_the_initializations() -> None:
+    from sb3_gps.trajopt.ilqg import ILQG
+
+    sc = Scenario(3, 4.0, (CarSpec(1, 30.0, 28.0), CarSpec(0, 70.0, 30.0)))
+    dyn, cost, T = DrivingDynamics(), StyleCost("aggressive", sc), 40
+    x0 = np.array([0.0, 4.0, 0.0, 30.0, 0.0, 0.0])
+    opt = ILQG(dyn, cost)
+    inits = heuristic_inits(dyn, sc, x0, T, (0.0, 4.0))
+    full = [opt.solve(x0, U0, max_iter=30, compute_controller=False) for U0 in inits]
+    best = int(np.argmin([r.cost for r in full]))
+    p = plan_path(dyn, cost, sc, x0, T, PathSearch((0.0, 4.0), max_iter=30))
+    assert p.init == best and p.cost == pytest.approx(float(full[best].cost), rel=1e-12)
+    np.testing.assert_allclose(p.U, full[best].U, atol=1e-12)
+    np.testing.assert_allclose(dyn.rollout(x0, p.U), p.X, atol=1e-9)
+    assert cost.value(p.X, p.U).sum() == pytest.approx(p.cost, rel=1e-9)
+    # More speeds can only find a cost at least as low: their initializations include the fewer speeds' ones.
+    assert p.cost <= plan_path(dyn, cost, sc, x0, T, PathSearch((0.0,), max_iter=30)).cost + 1e-9
+
+
+@pytest.mark.parametrize("kwargs", [{"speed_offsets": ()}, {"speed_offsets": (np.nan,)}, {"max_iter": 0}])
+def test_bad_path_search_is_rejected(kwargs: dict[str, object]) -> None:
+    with pytest.raises(ValueError, match="speed_offsets|max_iter"):
+        PathSearch(**kwargs)  # type: ignore[arg-type]
 
 
 def test_path_stats_and_style_check() -> None:

@@ -219,3 +219,23 @@ def test_cross_validation_fits_the_folds_gps_on_the_base_it_is_given(
     else:  # each fold's GP sits on that fold's linear fit, not on a common base
         assert not np.array_equal(gps[0]["warm_start"], gps[2]["warm_start"])
     assert s2 in (0.3, 10.0) and [r["input_noise"] for r in records] == [0.3, 10.0]
+
+
+def test_demo_cache_is_reused_only_for_the_same_demonstrator(tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    import numpy as np
+
+    scenario = ioc_driving.Scenario.from_seed(0)
+    x0s = ioc_driving.sample_initial_states(scenario, np.random.default_rng(0), 2)
+    path = tmp_path / "demos.npz"
+    caplog.set_level(logging.INFO, logger=ioc_driving.__name__)
+    first = ioc_driving.get_demos("evasive", scenario, x0s, 15, 5, path, 0.03)
+    again = ioc_driving.get_demos("evasive", scenario, x0s, 15, 5, path, 0.03)
+    assert np.array_equal(again.acts, first.acts)
+    assert sum("demos read from" in r.getMessage() for r in caplog.records) == 1
+    # Another noise seed or level drives them again, and the file then holds the new demos.
+    for seed, noise in ((6, 0.03), (6, 0.0)):
+        caplog.clear()
+        redriven = ioc_driving.get_demos("evasive", scenario, x0s, 15, seed, path, noise)
+        assert any("driven by another demonstrator" in r.getMessage() for r in caplog.records)
+        assert not np.array_equal(redriven.acts, first.acts)
+        assert np.array_equal(ioc_driving.DrivingDemos.load(path).acts, redriven.acts)

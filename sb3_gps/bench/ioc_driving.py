@@ -32,6 +32,7 @@ from __future__ import annotations
 
 import argparse
 import csv
+import dataclasses
 import importlib
 import io
 import json
@@ -55,6 +56,7 @@ from sb3_gps.envs.driving import (
     STYLES,
     DrivingDemos,
     DrivingDynamics,
+    PathSearch,
     PathStats,
     Scenario,
     StyleDemonstrator,
@@ -369,7 +371,12 @@ def _fold_linear_base(
 
 
 def get_demos(style: str, scenario: Scenario, x0s: Array, T: int, seed: int, path: Path, noise: float) -> DrivingDemos:
-    """The style's demos from ``x0s``, read from ``path`` if it holds exactly those starts, else driven and saved.
+    """The style's demos from ``x0s``, read from ``path`` if they are what the demonstrator drives now, else driven
+    and saved.
+
+    A file is reused when it holds exactly these starts and its first demo is the one the demonstrator drives
+    again from the first start with the same noise seed, so a file from another noise level, seed or
+    demonstrator (e.g. another :class:`~sb3_gps.envs.driving.PathSearch`) is driven again, not reused.
 
     :param style: the style.
     :param scenario: the traffic.
@@ -380,6 +387,7 @@ def get_demos(style: str, scenario: Scenario, x0s: Array, T: int, seed: int, pat
     :param noise: action noise standard deviation.
     :return: the demos.
     """
+    dem = StyleDemonstrator(style, scenario, noise_std=noise)
     if path.exists():
         demos = DrivingDemos.load(path)
         if (
@@ -389,8 +397,17 @@ def get_demos(style: str, scenario: Scenario, x0s: Array, T: int, seed: int, pat
             and demos.obs.shape[0] == x0s.shape[0]
             and np.allclose(demos.obs[:, 0], x0s)
         ):
-            logger.info("%s: demos read from %s", style, path)
-            return demos
+            ((X, U),) = dem.demonstrate(x0s[:1], T, np.random.default_rng(seed))
+            if np.allclose(demos.acts[0], U, rtol=0.0, atol=1e-9) and np.allclose(demos.obs[0], X, rtol=0.0, atol=1e-6):
+                logger.info("%s: demos read from %s", style, path)
+                return demos
+            logger.info("%s: %s was driven by another demonstrator; driving the demos again", style, path)
+    start = time.perf_counter()
+    pairs = dem.demonstrate(x0s, T, np.random.default_rng(seed))
+    logger.info("%s: %d demos driven in %.1fs", style, len(pairs), time.perf_counter() - start)
+    demos = DrivingDemos.from_pairs(pairs, scenario, style, dem.dynamics.dt)
+    demos.save(path)
+    return demos
     dem = StyleDemonstrator(style, scenario, noise_std=noise)
     start = time.perf_counter()
     pairs = dem.demonstrate(x0s, T, np.random.default_rng(seed))
@@ -646,6 +663,7 @@ def run(args: argparse.Namespace) -> tuple[dict[str, Any], str]:
             "horizon_steps": T,
             "dt": dyn.dt,
             "action_noise": args.noise,
+            "path_search": dataclasses.asdict(PathSearch()),
             "models": list(args.models),
             "gp": {
                 "form": (

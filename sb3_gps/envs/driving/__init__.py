@@ -34,9 +34,12 @@ from sb3_gps.envs.driving.features import (
 from sb3_gps.envs.driving.scenario import CAR_LENGTH, CAR_WIDTH, CarSpec, LaneChange, Scenario
 from sb3_gps.envs.driving.styles import (
     STYLES,
+    PathSearch,
+    PlannedPath,
     StyleCost,
     StyleDemonstrator,
     check_style,
+    heuristic_inits,
     plan_path,
     sample_initial_states,
 )
@@ -55,7 +58,9 @@ __all__ = [
     "LaneDeviation",
     "HeadingSquared",
     "OffRoad",
+    "PathSearch",
     "PathStats",
+    "PlannedPath",
     "Scenario",
     "SpeedFeatures",
     "StyleCost",
@@ -66,6 +71,7 @@ __all__ = [
     "classify_style",
     "driving_action_features",
     "driving_state_features",
+    "heuristic_inits",
     "path_stats",
     "plan_path",
     "sample_initial_states",

@@ -20,9 +20,10 @@ The styles:
 * ``evasive``: fast (150 km/h) with a wide repulsive zone around every car (keeps clearance);
 * ``tailgater``: attracted to the spot a car length behind other cars, with a weak speed preference.
 
-:class:`StyleDemonstrator` optimizes the hidden cost with iLQG (best of several initializations from
-:func:`heuristic_inits`) and then drives the optimized path's feedback controller with small Gaussian action
-noise, so examples are locally optimal and a little suboptimal, as a person's are.
+:class:`StyleDemonstrator` optimizes the hidden cost with iLQG (best of the cost-free initializations of
+:func:`heuristic_inits`, searched as :class:`PathSearch` says) and then drives the optimized path's feedback
+controller with small Gaussian action noise, so examples are locally optimal and a little suboptimal, as a
+person's are.
 """
 
 from __future__ import annotations
@@ -286,8 +287,42 @@ def lane_tracking_controls(
     return X, U
 
 
-def heuristic_inits(dynamics: DrivingDynamics, scenario: Scenario, x0: Array, T: int) -> list[Array]:
-    """iLQG initializations: zero actions, and tracking each lane at the initial speed.
+@dataclass(frozen=True)
+class PathSearch:
+    """How :func:`plan_path` searches for the best path: iLQG from every cost-free initialization.
+
+    The discrete choices of a driving path (which lane, pass a car or follow it) are set by the basin iLQG
+    starts in, so the search is multi-start. Tracking each lane at the initial speed alone misses basins
+    that both the demonstrators and the learned costs prefer: on the seed-0 training starts, adding the
+    speeds 4 m/s below and above found lower hidden costs on 4 of 16 tailgater and 8 of 16 aggressive
+    paths, and higher on none, for 2.5 times the planning time. Screening all ten starts with 10 or 15
+    iterations and refining only the cheapest few lost some of those basins (higher costs than the four starts
+    on 6 and 1 of the 16 tailgater paths); screening with 25 saved little time.
+
+    :param speed_offsets: offsets [m/s] of the tracked speed from the initial speed; each lane is tracked at
+        each of them.
+    :param max_iter: iLQG iteration limit per initialization.
+    :raises ValueError: on an empty ``speed_offsets``, non-finite offsets, or ``max_iter`` below 1.
+    """
+
+    speed_offsets: tuple[float, ...] = (-4.0, 0.0, 4.0)
+    max_iter: int = 100
+
+    def __post_init__(self) -> None:
+        if len(self.speed_offsets) == 0 or not np.all(np.isfinite(self.speed_offsets)):
+            raise ValueError(f"speed_offsets must be a non-empty tuple of finite speeds, got {self.speed_offsets}")
+        if self.max_iter < 1:
+            raise ValueError(f"max_iter must be >= 1, got {self.max_iter}")
+
+
+def heuristic_inits(
+    dynamics: DrivingDynamics,
+    scenario: Scenario,
+    x0: Array,
+    T: int,
+    speed_offsets: Sequence[float],
+) -> list[Array]:
+    """iLQG initializations: zero actions, and tracking each lane at the initial speed plus each offset.
 
     They use no cost, so a learned cost and a hidden one are planned from the same initializations.
 
@@ -295,11 +330,14 @@ def heuristic_inits(dynamics: DrivingDynamics, scenario: Scenario, x0: Array, T:
     :param scenario: the road.
     :param x0: initial state ``[6]``.
     :param T: number of steps.
-    :return: action sequences ``[T, 2]``.
+    :param speed_offsets: offsets [m/s] of the tracked speed from the initial one (speeds are kept >= 0).
+    :return: action sequences ``[T, 2]``: zeros, then the lanes at the first offset, at the second, ...
     """
     inits = [np.zeros((T, 2))]
-    for y in scenario.lane_centers:
-        inits.append(lane_tracking_controls(dynamics, x0, T, float(y), float(x0[V]))[1])
+    for dv in speed_offsets:
+        v_target = max(float(x0[V]) + float(dv), 0.0)
+        for y in scenario.lane_centers:
+            inits.append(lane_tracking_controls(dynamics, x0, T, float(y), v_target)[1])
     return inits
 
 
@@ -310,7 +348,7 @@ class PlannedPath:
     :param X: states ``[T + 1, 6]``.
     :param U: actions ``[T, 2]``.
     :param cost: its total cost under the planning cost.
-    :param init: index of the winning initialization.
+    :param init: index of the winning initialization (in :func:`heuristic_inits`' order).
     """
 
     X: Array
@@ -325,23 +363,24 @@ def plan_path(
     scenario: Scenario,
     x0: ArrayLike,
     T: int,
-    max_iter: int = 100,
+    search: PathSearch | None = None,
 ) -> PlannedPath:
-    """The best iLQG optimum of ``cost`` from :func:`heuristic_inits`.
+    """The best iLQG optimum of ``cost`` found by ``search`` (:class:`PathSearch`) from :func:`heuristic_inits`.
 
     :param dynamics: the ego dynamics.
     :param cost: the cost.
     :param scenario: the road (for the initializations).
     :param x0: initial state ``[6]``.
     :param T: number of steps.
-    :param max_iter: iLQG iteration limit per initialization.
+    :param search: the search (default :class:`PathSearch` ``()``).
     :return: the best path.
     """
+    s = PathSearch() if search is None else search
     x0a = np.asarray(x0, dtype=np.float64)
     opt = ILQG(dynamics, cost)
     best: PlannedPath | None = None
-    for i, U0 in enumerate(heuristic_inits(dynamics, scenario, x0a, T)):
-        res = opt.solve(x0a, U0, max_iter=max_iter, compute_controller=False)
+    for i, U0 in enumerate(heuristic_inits(dynamics, scenario, x0a, T, s.speed_offsets)):
+        res = opt.solve(x0a, U0, max_iter=s.max_iter, compute_controller=False)
         if best is None or res.cost < best.cost:
             best = PlannedPath(res.X, res.U, float(res.cost), i)
     assert best is not None
@@ -355,7 +394,7 @@ class StyleDemonstrator:
     :param scenario: the traffic.
     :param dynamics: the ego dynamics (default :class:`DrivingDynamics`).
     :param noise_std: standard deviation of the action noise (normalized units, default 0.03).
-    :param max_iter: iLQG iteration limit per initialization.
+    :param search: how its paths are planned (default :class:`PathSearch` ``()``, the learned costs' search too).
     :raises ValueError: on an unknown style or a negative noise level.
     """
 
@@ -365,7 +404,7 @@ class StyleDemonstrator:
         scenario: Scenario,
         dynamics: DrivingDynamics | None = None,
         noise_std: float = 0.03,
-        max_iter: int = 100,
+        search: PathSearch | None = None,
     ) -> None:
         check_style(style)
         if not (np.isfinite(noise_std) and noise_std >= 0.0):
@@ -375,7 +414,7 @@ class StyleDemonstrator:
         self.dynamics = DrivingDynamics() if dynamics is None else dynamics
         self.cost = StyleCost(style, scenario)
         self.noise_std = float(noise_std)
-        self.max_iter = int(max_iter)
+        self.search = PathSearch() if search is None else search
 
     def demonstrate(self, x0s: ArrayLike, T: int, rng: np.random.Generator) -> list[tuple[Array, Array]]:
         """One noisy, locally optimal demonstration per initial state.
@@ -389,7 +428,7 @@ class StyleDemonstrator:
         opt = ILQG(self.dynamics, self.cost)
         out = []
         for x0 in X0:
-            path = plan_path(self.dynamics, self.cost, self.scenario, x0, T, self.max_iter)
+            path = plan_path(self.dynamics, self.cost, self.scenario, x0, T, self.search)
             res = opt.solve(x0, path.U, max_iter=0, compute_controller=True)
             X = np.empty((T + 1, 6))
             U = np.empty((T, 2))
