@@ -239,3 +239,14 @@ def test_demo_cache_is_reused_only_for_the_same_demonstrator(tmp_path: Path, cap
         assert any("driven by another demonstrator" in r.getMessage() for r in caplog.records)
         assert not np.array_equal(redriven.acts, first.acts)
         assert np.array_equal(ioc_driving.DrivingDemos.load(path).acts, redriven.acts)
+
+
+def test_the_off_road_weight_is_held_nonnegative_in_both_models() -> None:
+    from sb3_gps.ioc.features import feature_labels
+
+    scenario, dyn = ioc_driving.Scenario.from_seed(0), ioc_driving.DrivingDynamics()
+    features = [*ioc_driving.driving_state_features(scenario), *ioc_driving.driving_action_features()]
+    labels = feature_labels(features)
+    for model in ("linear", "gp"):
+        ioc = ioc_driving.make_learner(model, dyn, scenario)
+        assert [labels[i] for i in ioc.nonnegative_weights] == ["2:off road"]

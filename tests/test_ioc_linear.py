@@ -213,3 +213,26 @@ def test_unfinished_augmented_lagrangian_raises_but_keeps_result() -> None:
         ioc.fit(demos)
     assert ioc.result_ is not None and not ioc.result_.converged and len(ioc.result_.rounds) == 1
     assert math.isfinite(ioc.result_.log_likelihood_regularized)
+
+
+def test_nonnegative_weights_hold_a_weight_at_zero_where_the_likelihood_wants_it_negative() -> None:
+    # The true cost rewards large x0 (a negative weight on a linear term): unconstrained, local IOC recovers
+    # that; held >= 0, the weight sits at the bound and the others are the fit without the feature.
+    features = [*FEATURES, LinearState([0])]
+    true_cost = LinearFeatureCost(features, [*W_TRUE, -4.0])
+    sol = ILQG(DYN, true_cost, temperature=1.0, mu_init=0.0).solve(np.zeros(2), np.zeros((T, 2)))
+    ctrl = sol.controller
+    assert ctrl is not None
+    rng = np.random.default_rng(3)
+    X, U = DYN.rollout_feedback(rng.normal(size=(300, 2)) * 5.0, ctrl, ctrl.sample_noise(rng, (300,)))
+    demos = [(X[i], U[i]) for i in range(300)]
+    free = LocalIOC(DYN, features).fit(demos)
+    assert free.weights[3] == pytest.approx(-4.0, rel=0.1)
+    held = LocalIOC(DYN, features, nonnegative_weights=[3]).fit(demos)
+    assert held.weights[3] == 0.0
+    without = LocalIOC(DYN, FEATURES).fit(demos)
+    np.testing.assert_allclose(held.weights[:3], without.weights, rtol=1e-4)
+    with pytest.raises(ValueError, match="nonnegative_weights must index"):
+        LocalIOC(DYN, features, nonnegative_weights=[4])
+    with pytest.raises(ValueError, match="nonnegative_weights must index"):
+        LocalIOC(DYN, features, init_weights=[1.0, 1.0, 1.0, -1.0], nonnegative_weights=[3])

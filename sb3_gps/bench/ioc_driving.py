@@ -56,6 +56,7 @@ from sb3_gps.envs.driving import (
     STYLES,
     DrivingDemos,
     DrivingDynamics,
+    OffRoad,
     PathSearch,
     PathStats,
     Scenario,
@@ -71,6 +72,7 @@ from sb3_gps.envs.driving import (
     within_tolerance,
 )
 from sb3_gps.ioc import IOCOptimizationError, LocalIOC
+from sb3_gps.ioc.features import Feature
 from sb3_gps.ioc.gp import DEFAULT_INDUCING_SELECTION, INDUCING_SELECTIONS
 
 logger = logging.getLogger(__name__)
@@ -186,10 +188,27 @@ def make_learner(
     state, actions = driving_state_features(scenario), driving_action_features()
     if model not in MODELS:
         raise ValueError(f"unknown cost model {model!r}; available: {', '.join(MODELS)}")
+    nonneg = off_road_weights([*state, *actions])
     if model == "linear":
         if quick:
-            return LocalIOC(dynamics, [*state, *actions], min_decrease=0.5, max_iter=30, max_restarts=1, reg_tol=1e-2)
-        return LocalIOC(dynamics, [*state, *actions], min_decrease=0.5, gtol=1e-6, ftol=1e-9, max_iter=300)
+            return LocalIOC(
+                dynamics,
+                [*state, *actions],
+                nonnegative_weights=nonneg,
+                min_decrease=0.5,
+                max_iter=30,
+                max_restarts=1,
+                reg_tol=1e-2,
+            )
+        return LocalIOC(
+            dynamics,
+            [*state, *actions],
+            nonnegative_weights=nonneg,
+            min_decrease=0.5,
+            gtol=1e-6,
+            ftol=1e-9,
+            max_iter=300,
+        )
     # From the linear solution w_r starts small: the linear cost alone already makes every Q_uu positive
     # definite, and a large w_r would first pull the weights away from it.
     reg_init = 1.0 if warm_start is None else GP_REG_INIT_WARM
@@ -214,6 +233,7 @@ def make_learner(
         "gp",
         linear_features=[*state, *actions],
         init_weights=warm_start,
+        nonnegative_weights=nonneg,
         reg_init=reg_init,
         min_decrease=0.5,
         gp_relative_noise=True,
@@ -223,6 +243,25 @@ def make_learner(
         gp_inducing_selection=inducing_selection,
         **settings,
     )
+
+
+def off_road_weights(features: Sequence[Feature]) -> tuple[int, ...]:
+    """Indices of the off-road features' weights among ``features``' linear weights (held ``>= 0``).
+
+    The demos stay on the road, so the off-road term is nearly 0 along them and the local likelihood hardly
+    determines its weight. A negative one makes leaving the road ever cheaper: on seed 3's evasive demos the
+    unconstrained linear fit gave it -6.35, and its paths left the road and reached 242 km/h.
+
+    :param features: the linearly weighted feature blocks, in order.
+    :return: the indices.
+    """
+    out: list[int] = []
+    start = 0
+    for f in features:
+        if isinstance(f, OffRoad):
+            out += range(start, start + f.size)
+        start += f.size
+    return tuple(out)
 
 
 def per_step_cost_scale(cost: Cost, demos: Sequence[tuple[Array, Array]]) -> float:

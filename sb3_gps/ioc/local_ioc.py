@@ -204,6 +204,10 @@ class LocalIOC:
         regularizer is always added after them.
     :param init_weights: initial linear weights (one per linearly weighted scalar feature); ``None`` means
         all ones.
+    :param nonnegative_weights: indices (in ``init_weights``' order) of linear weights held ``>= 0`` (default
+        none). Use it for a pure penalty the demos barely excite, such as an off-road term: the local
+        likelihood then hardly determines its weight, and a negative one makes the cost unbounded below away
+        from the demos, where a planner will find it.
     :param reg_init: first regularizer weight tried; it is doubled until every ``Q_uu`` is positive
         definite (default 1).
     :param reg_max: give up (:class:`IOCOptimizationError`) if ``w_r`` would exceed this (default 1e8).
@@ -250,6 +254,7 @@ class LocalIOC:
         *,
         linear_features: Sequence[Feature] = (),
         init_weights: ArrayLike | None = None,
+        nonnegative_weights: Sequence[int] = (),
         reg_init: float = 1.0,
         reg_max: float = 1e8,
         mu_init: float = 10.0,
@@ -308,6 +313,13 @@ class LocalIOC:
                     f"got {init_weights!r}"
                 )
         self.init_weights = w0
+        nonneg = tuple(int(i) for i in nonnegative_weights)
+        if any(not 0 <= i < size for i in nonneg) or any(w0[i] < 0.0 for i in nonneg):
+            raise ValueError(
+                f"nonnegative_weights must index the {size} linear weights, with non-negative initial weights there; "
+                f"got {tuple(nonnegative_weights)} with init_weights {w0}"
+            )
+        self.nonnegative_weights = nonneg
         self.reg_init = float(reg_init)
         self.reg_max = float(reg_max)
         self.mu_init = float(mu_init)
@@ -367,6 +379,10 @@ class LocalIOC:
             return f, grad
 
         bounds: list[tuple[float | None, float | None]] = [(None, None)] * (z0.size - 1) + [(0.0, None)]
+        # The linear weights are the entries just before w_r in both cost models.
+        first_weight = z0.size - 1 - self.init_weights.size
+        for i in self.nonnegative_weights:
+            bounds[first_weight + i] = (0.0, None)
         if frozen is not None:
             for i in range(*frozen.indices(z0.size - 1)):
                 bounds[i] = (float(z0[i]), float(z0[i]))
