@@ -703,6 +703,7 @@ def run(args: argparse.Namespace) -> tuple[dict[str, Any], str]:
             "dt": dyn.dt,
             "action_noise": args.noise,
             "path_search": dataclasses.asdict(PathSearch()),
+            "nonnegative_weights": "the off-road feature's, in both cost models (off_road_weights)",
             "models": list(args.models),
             "gp": {
                 "form": (
