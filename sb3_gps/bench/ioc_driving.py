@@ -447,13 +447,6 @@ def get_demos(style: str, scenario: Scenario, x0s: Array, T: int, seed: int, pat
     demos = DrivingDemos.from_pairs(pairs, scenario, style, dem.dynamics.dt)
     demos.save(path)
     return demos
-    dem = StyleDemonstrator(style, scenario, noise_std=noise)
-    start = time.perf_counter()
-    pairs = dem.demonstrate(x0s, T, np.random.default_rng(seed))
-    logger.info("%s: %d demos driven in %.1fs", style, len(pairs), time.perf_counter() - start)
-    demos = DrivingDemos.from_pairs(pairs, scenario, style, dem.dynamics.dt)
-    demos.save(path)
-    return demos
 
 
 def cost_map(cost: Cost, scenario: Scenario, t: float, speed: float, car: int, grid: tuple[Array, Array]) -> Array:
