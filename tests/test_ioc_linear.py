@@ -236,3 +236,25 @@ def test_nonnegative_weights_hold_a_weight_at_zero_where_the_likelihood_wants_it
         LocalIOC(DYN, features, nonnegative_weights=[4])
     with pytest.raises(ValueError, match="nonnegative_weights must index"):
         LocalIOC(DYN, features, init_weights=[1.0, 1.0, 1.0, -1.0], nonnegative_weights=[3])
+
+
+def test_a_non_finite_gradient_is_treated_as_the_undefined_region(monkeypatch: pytest.MonkeyPatch) -> None:
+    # The GP's gradient can overflow to NaN where its value is still finite. Such a point must be rejected
+    # like a non-positive-definite one, not handed to L-BFGS-B (whose next iterate would then be NaN).
+    demos = list(soft_optimal_demos(300, 1))
+    good = LocalIOC(DYN, FEATURES).fit(demos)
+    exact = LinearLikelihood.value_and_grad
+
+    def nan_gradient_below(self: LinearLikelihood, z: np.ndarray) -> tuple[float, np.ndarray | None]:
+        value, grad = exact(self, z)
+        if grad is not None and np.asarray(z)[0] < 0.9 * good.weights[0]:
+            grad = np.full_like(grad, np.nan)
+        return value, grad
+
+    monkeypatch.setattr(LinearLikelihood, "value_and_grad", nan_gradient_below)
+    # Started above the optimum, the line searches overshoot into the poisoned region on the way down.
+    ioc = LocalIOC(DYN, FEATURES, init_weights=[100.0, 10.0, 5.0])
+    learned = ioc.fit(demos)
+    assert ioc.result_ is not None and ioc.result_.converged
+    assert sum(r.infeasible_evaluations for r in ioc.result_.rounds) > 0
+    np.testing.assert_allclose(learned.weights, good.weights, rtol=1e-6)

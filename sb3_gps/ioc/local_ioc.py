@@ -129,7 +129,8 @@ class ALRound:
     :param log_likelihood: summed log-likelihood (with the regularizer) at the end of the round.
     :param lbfgs_iterations: L-BFGS-B iterations over all restarts.
     :param evaluations: objective evaluations (including non-positive-definite trial points).
-    :param infeasible_evaluations: trial points where some ``Q_uu`` was not positive definite.
+    :param infeasible_evaluations: trial points where some ``Q_uu`` was not positive definite, or where the
+        gradient was not finite.
     :param restarts: L-BFGS-B restarts after runs that stopped at the undefined region.
     :param message: L-BFGS-B's message of the last run.
     """
@@ -364,7 +365,9 @@ class LocalIOC:
         def fun(z: Array) -> tuple[float, Array]:
             state.evals += 1
             ll, g = objective.value_and_grad(z)
-            if g is None:
+            # A finite value with a non-finite gradient (an overflow inside the GP's gradient) is as
+            # unusable to L-BFGS-B as the undefined region, so it is treated the same way.
+            if g is None or not (math.isfinite(ll) and np.all(np.isfinite(g))):
                 state.infeasible += 1
                 # A finite value above every feasible one makes the line search backtrack; +inf or NaN
                 # would end L-BFGS-B's line search (and the run) at once.
