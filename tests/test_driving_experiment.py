@@ -178,6 +178,43 @@ def test_gp_noise_is_chosen_by_cross_validation_on_the_training_demos(tmp_path: 
     assert gp["gp_input_noise"] == best["input_noise"]
 
 
+def _without_timings(obj: Any) -> Any:
+    """A results dict without what may differ between two runs of the same computation: seconds and jobs."""
+    if isinstance(obj, dict):
+        return {k: _without_timings(v) for k, v in obj.items() if "seconds" not in k and k != "jobs"}
+    if isinstance(obj, list):
+        return [_without_timings(v) for v in obj]
+    return obj
+
+
+@pytest.mark.slow
+def test_the_results_do_not_depend_on_the_number_of_jobs(tmp_path: Path) -> None:
+    import numpy as np
+
+    # Two candidates on fold bases: the demo sets, both folds' linear bases, the 2 x 2 fold fits and the holdout
+    # paths all go through the pool.
+    argv = ["--styles", "tailgater", "--n-train", "4", "--n-holdout", "2", "--horizon", "20", "--quick", "--no-gif"]
+    runs = {}
+    for jobs in (1, 2):
+        _via_cli([*argv, "--gp-noise", "0.3", "10", "--jobs", str(jobs), "--out", str(tmp_path / f"jobs{jobs}")])
+        runs[jobs] = json.loads((tmp_path / f"jobs{jobs}" / "results.json").read_text())
+    assert runs[1]["settings"]["jobs"] == 1 and runs[2]["settings"]["jobs"] == 2
+    gp = runs[2]["styles"]["tailgater"]["models"]["gp"]
+    assert [r["input_noise"] for r in gp["gp_input_noise_selection"]] == [0.3, 10.0]
+    assert all(not r["failed"] for r in gp["gp_input_noise_selection"])
+    assert _without_timings(runs[2]) == _without_timings(runs[1])  # exactly: same floats in every process
+    assert (tmp_path / "jobs2" / "table.md").read_text() == (tmp_path / "jobs1" / "table.md").read_text()
+    for name in ("tailgater_train.npz", "tailgater_holdout.npz"):
+        one, two = (ioc_driving.DrivingDemos.load(tmp_path / f"jobs{j}" / "demos" / name) for j in (1, 2))
+        assert np.array_equal(one.obs, two.obs) and np.array_equal(one.acts, two.acts)
+
+
+def test_bad_jobs_are_rejected_before_anything_is_written(tmp_path: Path) -> None:
+    with pytest.raises(SystemExit, match="--jobs must be positive"):
+        _via_cli(["--jobs", "0", "--out", str(tmp_path)])
+    assert not any(tmp_path.iterdir())
+
+
 def test_bad_gp_noise_options_are_rejected_before_anything_is_written(tmp_path: Path) -> None:
     with pytest.raises(SystemExit, match="--gp-noise values must be positive"):
         _via_cli(["--gp-noise", "1", "-2", "--out", str(tmp_path)])

@@ -26,6 +26,10 @@ Outputs in ``--out`` (default ``benchmarks/results/ioc/driving/``, relative to t
 maps of each learned cost around the other cars), ``<style>.gif`` (one learned GP path per style) and
 ``demos/<style>_{train,holdout}.npz``.
 The table is also printed. The figures and GIFs need matplotlib and imageio (the ``bench`` extra).
+
+``--jobs N`` runs the independent pieces of each style (its two demo sets, the cross-validation's folds and
+fold x candidate fits, the holdout paths) in ``N`` single-threaded processes
+(:class:`~sb3_gps.bench.processes.Workers`); every number is the same as with one.
 """
 
 from __future__ import annotations
@@ -49,6 +53,7 @@ from typing import Any
 import numpy as np
 from numpy.typing import ArrayLike
 
+from sb3_gps.bench.processes import Workers
 from sb3_gps.costs.base import Array, Cost
 from sb3_gps.envs.driving import (
     CAR_LENGTH,
@@ -313,6 +318,7 @@ def select_gp_noise(
     quick: bool = False,
     base: LinearBase | None = None,
     inducing_selection: str = DEFAULT_INDUCING_SELECTION,
+    workers: Workers | None = None,
 ) -> tuple[float, list[dict[str, Any]]]:
     """The GP's input noise ``s2`` by cross-validation on the training demos (the holdout is not looked at).
 
@@ -333,6 +339,8 @@ def select_gp_noise(
     :param quick: smoke-test IOC settings.
     :param base: the linear base of every fold's GP; ``None`` refits it per fold.
     :param inducing_selection: how the GPs choose their inducing points (:func:`make_learner`).
+    :param workers: where the folds' linear bases, and then the fold x candidate fits, run (independent of each
+        other; the results do not depend on it); ``None``: in this process.
     :return: the chosen ``s2`` and one record per candidate (its pooled statistics, ratios, score, seconds).
         With a single candidate that candidate and no records; if every candidate's fit fails, :data:`GP_NOISE`.
     :raises ValueError: with fewer than 2 folds or 2 demos.
@@ -343,36 +351,46 @@ def select_gp_noise(
     if folds < 2:
         raise ValueError(f"choosing the GP noise by cross-validation needs 2 folds and 2 demos, got {folds}")
     T = np.shape(pairs[0][1])[0]
+    workers = Workers() if workers is None else workers
     planned: dict[float, list[tuple[Array, Array]]] = {float(c): [] for c in candidates}
     seconds = dict.fromkeys(planned, 0.0)
     failed: set[float] = set()
-    for fold in range(folds):
-        validation = [p for i, p in enumerate(pairs) if i % folds == fold]
-        fitting = [p for i, p in enumerate(pairs) if i % folds != fold]
-        fold_base = base if base is not None else _fold_linear_base(style, fold, fitting, scenario, dynamics, quick)
-        if fold_base is None:
-            failed.update(planned)
-            break
-        for s2 in planned:
-            if s2 in failed:
-                continue
-            start = time.perf_counter()
-            ioc = make_learner(
-                "gp",
-                dynamics,
-                scenario,
-                quick,
-                warm_start=fold_base.weights,
-                output_scale=fold_base.output_scale,
-                gp_noise=s2,
-                inducing_selection=inducing_selection,
-            )
-            cost = _fit_or_none(ioc, fitting, f"{style} fold {fold} GP s2={s2:g}")
-            if cost is None:
+    validation = [[p for i, p in enumerate(pairs) if i % folds == fold] for fold in range(folds)]
+    fitting = [[p for i, p in enumerate(pairs) if i % folds != fold] for fold in range(folds)]
+    if base is None:
+        n = folds
+        bases = workers.map(
+            _fold_linear_base, [style] * n, range(folds), fitting, [scenario] * n, [dynamics] * n, [quick] * n
+        )
+    else:
+        bases = [base] * folds
+    if any(b is None for b in bases):
+        failed.update(planned)
+    else:
+        # Every (fold, candidate) fit, also those of a candidate that already failed in another fold: they are
+        # independent, so that the pool can run them all at once.
+        tasks = [(fold, s2) for fold in range(folds) for s2 in planned]
+        n = len(tasks)
+        outcomes = workers.map(
+            _validation_paths,
+            [style] * n,
+            [fold for fold, _ in tasks],
+            [s2 for _, s2 in tasks],
+            [fitting[fold] for fold, _ in tasks],
+            [[X[0] for X, _ in validation[fold]] for fold, _ in tasks],
+            [T] * n,
+            [scenario] * n,
+            [dynamics] * n,
+            [quick] * n,
+            [bases[fold] for fold, _ in tasks],
+            [inducing_selection] * n,
+        )
+        for (_, s2), (paths, task_s) in zip(tasks, outcomes, strict=True):
+            seconds[s2] += task_s
+            if paths is None:
                 failed.add(s2)
-                continue
-            planned[s2] += [(p.X, p.U) for p in (plan_path(dynamics, cost, scenario, X[0], T) for X, _ in validation)]
-            seconds[s2] += time.perf_counter() - start
+            else:
+                planned[s2] += paths
     reference = path_stats(pairs, scenario, dynamics.dt)
     records: list[dict[str, Any]] = []
     for s2, paths in planned.items():
@@ -391,6 +409,39 @@ def select_gp_noise(
         return GP_NOISE, records
     best = min(usable, key=lambda r: (r["score"], sum(r["tolerance_ratios"].values())))
     return float(best["input_noise"]), records
+
+
+def _validation_paths(
+    style: str,
+    fold: int,
+    s2: float,
+    fitting: Sequence[tuple[Array, Array]],
+    starts: Sequence[Array],
+    T: int,
+    scenario: Scenario,
+    dynamics: DrivingDynamics,
+    quick: bool,
+    base: LinearBase,
+    inducing_selection: str,
+) -> tuple[list[tuple[Array, Array]] | None, float]:
+    """One cross-validation task of :func:`select_gp_noise`: the GP of ``s2`` on ``base``, fitted to the other
+    folds' demos, and its paths from the validation starts; ``None`` paths if the fit fails. Also the seconds."""
+    start = time.perf_counter()
+    ioc = make_learner(
+        "gp",
+        dynamics,
+        scenario,
+        quick,
+        warm_start=base.weights,
+        output_scale=base.output_scale,
+        gp_noise=s2,
+        inducing_selection=inducing_selection,
+    )
+    cost = _fit_or_none(ioc, fitting, f"{style} fold {fold} GP s2={s2:g}")
+    if cost is None:
+        return None, time.perf_counter() - start
+    paths = [(p.X, p.U) for p in (plan_path(dynamics, cost, scenario, x0, T) for x0 in starts)]
+    return paths, time.perf_counter() - start
 
 
 def _fold_linear_base(
@@ -695,6 +746,7 @@ def run(args: argparse.Namespace) -> tuple[dict[str, Any], str]:
             "horizon_steps": T,
             "dt": dyn.dt,
             "action_noise": args.noise,
+            "jobs": args.jobs,
             "path_search": dataclasses.asdict(PathSearch()),
             "nonnegative_weights": "the off-road feature's, in both cost models (off_road_weights)",
             "models": list(args.models),
@@ -722,92 +774,104 @@ def run(args: argparse.Namespace) -> tuple[dict[str, Any], str]:
         },
         "styles": {},
     }
-    for k, style in enumerate(styles):
-        train = get_demos(style, scenario, x_train, T, 1000 + k, out / "demos" / f"{style}_train.npz", args.noise)
-        hold = get_demos(style, scenario, x_hold, T, 2000 + k, out / "demos" / f"{style}_holdout.npz", args.noise)
-        stats[style] = {"holdout": path_stats(hold.pairs(), scenario, dyn.dt)}
-        paths[style] = {}
-        entry: dict[str, Any] = {"holdout": stats[style]["holdout"].as_dict(), "models": {}}
-        logger.info("%s holdout: %s", style, stats[style]["holdout"])
-        # The linear fit first: its weights warm-start the GP's linear part (make_learner), and it is
-        # fitted for that even when only the GP is asked for.
-        warm: Array | None = None
-        warm_s, warm_scale = 0.0, 1.0
-        order = ["linear"] if "gp" in args.models else []
-        order += [m for m in args.models if m not in order]
-        for model in order:
-            gp = model == "gp"
-            noise, select_s = GP_NOISE, 0.0
-            selection: list[dict[str, Any]] = []
-            if gp:
-                start = time.perf_counter()
-                # The linear fit came first (order); if it failed, the folds refit their own bases.
-                noise, selection = select_gp_noise(
-                    style,
-                    train.pairs(),
-                    scenario,
+    # Independent fits and plans run in --jobs processes; the results do not depend on how many.
+    with Workers(args.jobs) as workers:
+        for k, style in enumerate(styles):
+            train, hold = workers.map(
+                get_demos,
+                [style] * 2,
+                [scenario] * 2,
+                [x_train, x_hold],
+                [T] * 2,
+                [1000 + k, 2000 + k],
+                [out / "demos" / f"{style}_train.npz", out / "demos" / f"{style}_holdout.npz"],
+                [args.noise] * 2,
+            )
+            stats[style] = {"holdout": path_stats(hold.pairs(), scenario, dyn.dt)}
+            paths[style] = {}
+            entry: dict[str, Any] = {"holdout": stats[style]["holdout"].as_dict(), "models": {}}
+            logger.info("%s holdout: %s", style, stats[style]["holdout"])
+            # The linear fit first: its weights warm-start the GP's linear part (make_learner), and it is
+            # fitted for that even when only the GP is asked for.
+            warm: Array | None = None
+            warm_s, warm_scale = 0.0, 1.0
+            order = ["linear"] if "gp" in args.models else []
+            order += [m for m in args.models if m not in order]
+            for model in order:
+                gp = model == "gp"
+                noise, select_s = GP_NOISE, 0.0
+                selection: list[dict[str, Any]] = []
+                if gp:
+                    start = time.perf_counter()
+                    # The linear fit came first (order); if it failed, the folds refit their own bases.
+                    noise, selection = select_gp_noise(
+                        style,
+                        train.pairs(),
+                        scenario,
+                        dyn,
+                        args.gp_noise,
+                        args.cv_folds,
+                        args.quick,
+                        base=LinearBase(warm, warm_scale) if args.cv_base == "training" and warm is not None else None,
+                        inducing_selection=args.gp_inducing,
+                        workers=workers,
+                    )
+                    select_s = time.perf_counter() - start
+                    logger.info("%s GP: s2 = %g chosen in %.0fs", style, noise, select_s)
+                ioc = make_learner(
+                    model,
                     dyn,
-                    args.gp_noise,
-                    args.cv_folds,
+                    scenario,
                     args.quick,
-                    base=LinearBase(warm, warm_scale) if args.cv_base == "training" and warm is not None else None,
+                    warm_start=warm if gp else None,
+                    output_scale=warm_scale,
+                    gp_noise=noise,
                     inducing_selection=args.gp_inducing,
                 )
-                select_s = time.perf_counter() - start
-                logger.info("%s GP: s2 = %g chosen in %.0fs", style, noise, select_s)
-            ioc = make_learner(
-                model,
-                dyn,
-                scenario,
-                args.quick,
-                warm_start=warm if gp else None,
-                output_scale=warm_scale,
-                gp_noise=noise,
-                inducing_selection=args.gp_inducing,
-            )
-            start = time.perf_counter()
-            try:
-                cost = ioc.fit(train.pairs())
-            except IOCOptimizationError as exc:  # recorded, and the other fits still run
-                logger.warning("%s %s: IOC failed: %s", style, model, exc)
-                entry["models"][model] = {"error": str(exc)}
-                continue
-            fit_s = time.perf_counter() - start
-            if model == "linear":
-                assert ioc.result_ is not None
-                warm, warm_s = ioc.result_.weights.copy(), fit_s
-                warm_scale = per_step_cost_scale(cost, train.pairs())
-                if model not in args.models:
+                start = time.perf_counter()
+                try:
+                    cost = ioc.fit(train.pairs())
+                except IOCOptimizationError as exc:  # recorded, and the other fits still run
+                    logger.warning("%s %s: IOC failed: %s", style, model, exc)
+                    entry["models"][model] = {"error": str(exc)}
                     continue
-            start = time.perf_counter()
-            planned = [plan_path(dyn, cost, scenario, x0, T) for x0 in x_hold]
-            plan_s = time.perf_counter() - start
-            learned[model][style] = cost
-            paths[style][model] = [(p.X, p.U) for p in planned]
-            stats[style][model] = path_stats(paths[style][model], scenario, dyn.dt)
-            res = ioc.result_
-            assert res is not None
-            entry["models"][model] = {
-                "stats": stats[style][model].as_dict(),
-                "fit_seconds": fit_s,
-                "plan_seconds": plan_s,
-                "log_likelihood": res.log_likelihood,
-                "al_rounds": len(res.rounds),
-                "evaluations": int(sum(r.evaluations for r in res.rounds)),
-                "linear_weights": dict(zip(res.labels, res.weights.tolist(), strict=True)),
-            }
-            if res.gp is not None:
-                entry["models"][model]["gp_lambda"] = res.gp.lam.tolist()
-                entry["models"][model]["gp_y_range"] = [float(res.gp.y.min()), float(res.gp.y.max())]
-                entry["models"][model]["warm_start"] = "linear" if warm is not None else "ones"
-                entry["models"][model]["warm_start_fit_seconds"] = warm_s
-                entry["models"][model]["gp_output_scale"] = warm_scale
-                entry["models"][model]["gp_beta"] = res.gp.beta
-                entry["models"][model]["gp_input_noise"] = noise
-                entry["models"][model]["gp_input_noise_selection"] = selection
-                entry["models"][model]["gp_input_noise_selection_seconds"] = select_s
-            logger.info("%s %s: %s (fit %.0fs, plan %.0fs)", style, model, stats[style][model], fit_s, plan_s)
-        results["styles"][style] = entry
+                fit_s = time.perf_counter() - start
+                if model == "linear":
+                    assert ioc.result_ is not None
+                    warm, warm_s = ioc.result_.weights.copy(), fit_s
+                    warm_scale = per_step_cost_scale(cost, train.pairs())
+                    if model not in args.models:
+                        continue
+                start = time.perf_counter()
+                n = len(x_hold)
+                planned = workers.map(plan_path, [dyn] * n, [cost] * n, [scenario] * n, list(x_hold), [T] * n)
+                plan_s = time.perf_counter() - start
+                learned[model][style] = cost
+                paths[style][model] = [(p.X, p.U) for p in planned]
+                stats[style][model] = path_stats(paths[style][model], scenario, dyn.dt)
+                res = ioc.result_
+                assert res is not None
+                entry["models"][model] = {
+                    "stats": stats[style][model].as_dict(),
+                    "fit_seconds": fit_s,
+                    "plan_seconds": plan_s,
+                    "log_likelihood": res.log_likelihood,
+                    "al_rounds": len(res.rounds),
+                    "evaluations": int(sum(r.evaluations for r in res.rounds)),
+                    "linear_weights": dict(zip(res.labels, res.weights.tolist(), strict=True)),
+                }
+                if res.gp is not None:
+                    entry["models"][model]["gp_lambda"] = res.gp.lam.tolist()
+                    entry["models"][model]["gp_y_range"] = [float(res.gp.y.min()), float(res.gp.y.max())]
+                    entry["models"][model]["warm_start"] = "linear" if warm is not None else "ones"
+                    entry["models"][model]["warm_start_fit_seconds"] = warm_s
+                    entry["models"][model]["gp_output_scale"] = warm_scale
+                    entry["models"][model]["gp_beta"] = res.gp.beta
+                    entry["models"][model]["gp_input_noise"] = noise
+                    entry["models"][model]["gp_input_noise_selection"] = selection
+                    entry["models"][model]["gp_input_noise_selection_seconds"] = select_s
+                logger.info("%s %s: %s (fit %.0fs, plan %.0fs)", style, model, stats[style][model], fit_s, plan_s)
+            results["styles"][style] = entry
     table = report(results, stats, styles, list(args.models), out)
     # Fig. 4.7 maps around one car in the middle lane at t = 6.5 s, ego at each style's holdout speed.
     speeds = {s: stats[s]["holdout"].speed_kmh / 3.6 for s in styles}
@@ -871,6 +935,13 @@ def build_parser(parser: argparse.ArgumentParser | None = None) -> argparse.Argu
         default=DEFAULT_INDUCING_SELECTION,
         help="GP inducing points: evenly spaced in time, or farthest-point sampling in the GP inputs",
     )
+    p.add_argument(
+        "--jobs",
+        type=int,
+        default=1,
+        help="processes for the independent fits and plans (demo sets, cross-validation folds and candidates, "
+        "holdout paths), each single-threaded; the results do not depend on it",
+    )
     p.add_argument("--no-gif", action="store_true", help="skip the GIFs")
     p.add_argument("--quick", action="store_true", help="smoke-test IOC settings (not for results)")
     p.add_argument(
@@ -896,8 +967,8 @@ def execute(args: argparse.Namespace) -> dict[str, Any]:
     :raises SystemExit: on a non-positive size, a GP noise that is not positive and finite, several GP noises
         without 2 folds, or ``--report-only`` without an earlier run's ``results.json``.
     """
-    if min(args.n_train, args.n_holdout, args.horizon) < 1:
-        raise SystemExit("--n-train, --n-holdout and --horizon must be positive")
+    if min(args.n_train, args.n_holdout, args.horizon, args.jobs) < 1:
+        raise SystemExit("--n-train, --n-holdout, --horizon and --jobs must be positive")
     if not all(np.isfinite(s2) and s2 > 0.0 for s2 in args.gp_noise):
         raise SystemExit(f"--gp-noise values must be positive and finite, got {args.gp_noise}")
     if len(args.gp_noise) > 1 and min(args.cv_folds, args.n_train) < 2:

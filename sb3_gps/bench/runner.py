@@ -11,14 +11,13 @@ from __future__ import annotations
 
 import json
 import logging
-import multiprocessing
 import os
 import platform
 import shutil
 import tempfile
 import time
 from collections.abc import Callable, Iterable, Sequence
-from concurrent.futures import ProcessPoolExecutor, as_completed
+from concurrent.futures import as_completed
 from dataclasses import asdict, replace
 from pathlib import Path
 from typing import Any
@@ -27,15 +26,13 @@ import numpy as np
 
 from sb3_gps.bench.config import Budget, RunSpec
 from sb3_gps.bench.hyperparameters import constructor_settings
+from sb3_gps.bench.processes import SINGLE_THREAD_ENV, single_threaded_pool
 from sb3_gps.bench.registry import ALGORITHMS, Suite
 
 logger = logging.getLogger(__name__)
 
 RESULT_VERSION = 1
 """Version of the ``result.json`` layout."""
-
-SINGLE_THREAD_ENV = {"OPENBLAS_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "OMP_NUM_THREADS": "1"}
-"""Environment of parallel workers: one BLAS thread each (torch is set to one thread too)."""
 
 UNBOUNDED_TIMESTEPS = 10**12
 """``total_timesteps`` passed to ``learn`` when the budget callback, not SB3, stops the run."""
@@ -260,13 +257,6 @@ def execute_run(spec: RunSpec) -> dict[str, Any]:
     return {**result, "skipped": False}
 
 
-def _init_worker() -> None:
-    os.environ.update(SINGLE_THREAD_ENV)
-    import torch as th
-
-    th.set_num_threads(1)
-
-
 def run_local(
     specs: Iterable[RunSpec], jobs: int = 1, on_result: Callable[[RunSpec, dict[str, Any]], None] | None = None
 ) -> list[dict[str, Any]]:
@@ -291,21 +281,11 @@ def run_local(
             if on_result is not None:
                 on_result(s, results[i])  # type: ignore[arg-type]
         return [r for r in results if r is not None]
-    saved = {k: os.environ.get(k) for k in SINGLE_THREAD_ENV}
-    os.environ.update(SINGLE_THREAD_ENV)  # spawned children inherit it before they import numpy
-    try:
-        ctx = multiprocessing.get_context("spawn")
-        with ProcessPoolExecutor(max_workers=jobs, mp_context=ctx, initializer=_init_worker) as pool:
-            futures = {pool.submit(execute_run, replace(s, progress=False, threads=1)): i for i, s in enumerate(specs)}
-            for fut in as_completed(futures):
-                i = futures[fut]
-                results[i] = fut.result()
-                if on_result is not None:
-                    on_result(specs[i], results[i])  # type: ignore[arg-type]
-    finally:
-        for k, v in saved.items():
-            if v is None:
-                os.environ.pop(k, None)
-            else:
-                os.environ[k] = v
+    with single_threaded_pool(jobs) as pool:
+        futures = {pool.submit(execute_run, replace(s, progress=False, threads=1)): i for i, s in enumerate(specs)}
+        for fut in as_completed(futures):
+            i = futures[fut]
+            results[i] = fut.result()
+            if on_result is not None:
+                on_result(specs[i], results[i])  # type: ignore[arg-type]
     return [r for r in results if r is not None]
