@@ -111,6 +111,22 @@ def test_script_rerun_reads_the_demos_back_and_gives_the_same_table(
 
 
 @pytest.mark.slow
+def test_a_run_of_one_style_drives_the_same_demos_as_a_run_of_all(
+    quick_run: Path, tmp_path: Path, caplog: pytest.LogCaptureFixture
+) -> None:
+    out = tmp_path / "driving"
+    (out / "demos").mkdir(parents=True)
+    for name in ("tailgater_train.npz", "tailgater_holdout.npz"):
+        shutil.copy(quick_run / "demos" / name, out / "demos" / name)
+    caplog.set_level(logging.INFO, logger=ioc_driving.__name__)
+    _via_cli([*QUICK, "--styles", "tailgater", "--models", "linear", "--no-gif", "--out", str(out)])
+    messages = [r.getMessage() for r in caplog.records]
+    # The cache is reused only if the demonstrator, driving again with the run's noise seed, gives its first demo.
+    assert sum("demos read from" in m for m in messages) == 2
+    assert not any("demos driven" in m or "another demonstrator" in m for m in messages)
+
+
+@pytest.mark.slow
 def test_report_only_rebuilds_the_table_from_results_json(quick_run: Path, tmp_path: Path) -> None:
     shutil.copy(quick_run / "results.json", tmp_path / "results.json")
     results = _via_driving_script(["--report-only", "--out", str(tmp_path)])

@@ -776,7 +776,10 @@ def run(args: argparse.Namespace) -> tuple[dict[str, Any], str]:
     }
     # Independent fits and plans run in --jobs processes; the results do not depend on how many.
     with Workers(args.jobs) as workers:
-        for k, style in enumerate(styles):
+        for style in styles:
+            # The noise seeds follow the style, not its place in --styles, so that a run of some styles drives
+            # (and reads back from the cache) the same demos as a run of all.
+            k = STYLES.index(style)
             train, hold = workers.map(
                 get_demos,
                 [style] * 2,
