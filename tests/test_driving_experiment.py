@@ -194,15 +194,6 @@ def test_gp_noise_is_chosen_by_cross_validation_on_the_training_demos(tmp_path: 
     assert gp["gp_input_noise"] == best["input_noise"]
 
 
-def _without_timings(obj: Any) -> Any:
-    """A results dict without what may differ between two runs of the same computation: seconds and jobs."""
-    if isinstance(obj, dict):
-        return {k: _without_timings(v) for k, v in obj.items() if "seconds" not in k and k != "jobs"}
-    if isinstance(obj, list):
-        return [_without_timings(v) for v in obj]
-    return obj
-
-
 @pytest.mark.slow
 def test_the_results_do_not_depend_on_the_number_of_jobs(tmp_path: Path) -> None:
     import numpy as np
@@ -218,7 +209,8 @@ def test_the_results_do_not_depend_on_the_number_of_jobs(tmp_path: Path) -> None
     gp = runs[2]["styles"]["tailgater"]["models"]["gp"]
     assert [r["input_noise"] for r in gp["gp_input_noise_selection"]] == [0.3, 10.0]
     assert all(not r["failed"] for r in gp["gp_input_noise_selection"])
-    assert _without_timings(runs[2]) == _without_timings(runs[1])  # exactly: same floats in every process
+    # Exactly: the same floats in every process.
+    assert ioc_driving.without_timings(runs[2]) == ioc_driving.without_timings(runs[1])
     assert (tmp_path / "jobs2" / "table.md").read_text() == (tmp_path / "jobs1" / "table.md").read_text()
     for name in ("tailgater_train.npz", "tailgater_holdout.npz"):
         one, two = (ioc_driving.DrivingDemos.load(tmp_path / f"jobs{j}" / "demos" / name) for j in (1, 2))

@@ -716,6 +716,20 @@ def report_only(out: Path) -> str:
     return report(results, stats, styles, models, out)
 
 
+def without_timings(results: Any) -> Any:
+    """``results`` (e.g. a ``results.json``) without what differs between two runs of the same computation:
+    every ``*seconds*`` entry and the ``jobs`` setting. Two runs of the same options give equal dicts.
+
+    :param results: the results, or any part of them.
+    :return: a copy without those entries.
+    """
+    if isinstance(results, dict):
+        return {k: without_timings(v) for k, v in results.items() if "seconds" not in k and k != "jobs"}
+    if isinstance(results, list):
+        return [without_timings(v) for v in results]
+    return results
+
+
 def run(args: argparse.Namespace) -> tuple[dict[str, Any], str]:
     """The experiment (module docstring).
 
