@@ -99,7 +99,7 @@ def test_feature_set_and_profiles() -> None:
     feats = driving_state_features(sc) + driving_action_features()
     X, U = _trajectory(sc)
     out = evaluate_features(feats, X, U)
-    assert out.size == 2 + 1 + 1 + 10 + 1 + 2  # speed, lane, off road, zones, heading; actions
+    assert out.size == 2 + 1 + 1 + 8 + 1 + 2  # speed, lane, off road, zones, heading; actions
     # Action magnitudes: gas^2 and steer^2, zero in the final row.
     np.testing.assert_allclose(out.f[:-1, -2:], U**2)
     assert np.all(out.f[-1, -2:] == 0.0)

@@ -344,22 +344,15 @@ DEFAULT_ZONES: tuple[Zone, ...] = (
     Zone("side", 0.0, 4.0, 6.0, 1.2, mirror=True),
     Zone("broad behind", -6.0 * L, 0.0, 20.0, 1.5),
     Zone("broad front", 6.0 * L, 0.0, 20.0, 1.5),
-    Zone("wide behind", -6.0 * L, 0.0, 20.0, 4.0),
-    Zone("wide front", 6.0 * L, 0.0, 20.0, 4.0),
 )
 """Default zones of :class:`CarGaussians` (car length ``L = 5`` m, lane width 4 m): the car itself, two car
-lengths behind and in front, five car lengths behind and in front (wider), the neighbouring lanes, broad
-zones (20 m standard deviation) six car lengths behind and in front, and the same laterally wide (one lane
-width), reaching into the neighbouring lanes.
+lengths behind and in front, five car lengths behind and in front (wider), the neighbouring lanes, and broad
+zones (20 m standard deviation) six car lengths behind and in front.
 
 The broad zones are what lets a cost prefer staying behind a car to passing it, a choice between paths far
 apart that the narrow zones cannot express: without them the linear IOC of the tailgater's 16 training demos,
 planned from those demos' own starts, spends 14.8 s in front of cars against the demos' 8.4 s; with them 7.6 s
-(README, driving). The wide zones let a car in the next lane pull or push, which decides when to change
-lanes: a person's (and the hidden costs') liking for a spot behind a car does not stop at the lane line.
-Without them the linear tailgater cost of the final code, planned from its own training starts, stayed behind
-its car too long and spent 4.3 s (seed 0) and 5.7 s (seed 4) in front of cars against the demos' 7.7 s and
-9.5 s; with them 7.5 s and 8.8 s (training demos only; sensitivity README)."""
+(README, driving)."""
 
 
 class CarGaussians(_StateFeature):
@@ -424,7 +417,7 @@ def driving_state_features(scenario: Scenario, v_ref: float = 30.0, v_scale: flo
     :param scenario: the traffic and road.
     :param v_ref: reference speed of :class:`SpeedFeatures` [m/s].
     :param v_scale: its scale [m/s].
-    :return: the feature blocks (``2 + 1 + 1 + 10 + 1 = 15`` scalar features with the default zones).
+    :return: the feature blocks (``2 + 1 + 1 + 8 + 1 = 13`` scalar features with the default zones).
     """
     centers = scenario.lane_centers
     return [
