@@ -23,6 +23,7 @@ from typing import Any
 import pytest
 
 from sb3_gps.bench import cli, ioc_driving
+from sb3_gps.bench.ioc_driving import cross_validation
 
 os.environ.setdefault("SDL_VIDEODRIVER", "offscreen")
 
@@ -251,7 +252,7 @@ def test_cross_validation_fits_the_folds_gps_on_the_base_it_is_given(
         made.append({"model": model, **kwargs})
         return real(model, *args, **kwargs)  # type: ignore[arg-type]
 
-    monkeypatch.setattr(ioc_driving, "make_learner", recording)
+    monkeypatch.setattr(cross_validation, "make_learner", recording)  # where select_gp_noise looks it up
     s2, records = ioc_driving.select_gp_noise(
         "tailgater", pairs, scenario, dyn, [0.3, 10.0], 2, quick=True, base=base, inducing_selection="farthest"
     )

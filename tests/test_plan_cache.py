@@ -18,8 +18,7 @@ import gymnasium as gym
 import numpy as np
 import pytest
 
-import sb3_gps
-from sb3_gps.algos import ConstrainedGPS
+from sb3_gps.algos import ConstrainedGPS, base
 from sb3_gps.costs import LocomotionCost
 from sb3_gps.trajopt import ILQGSettings
 from sb3_gps.trajopt.controller import LinearGaussianController
@@ -132,7 +131,8 @@ def test_env_model_kwargs_and_version_miss(
     env.unwrapped.model.opt.timestep *= 0.5  # type: ignore[attr-defined]
     _model(tmp_path, env=env)._initial_controllers()
     assert len(planner_calls) == n + 4
-    monkeypatch.setattr(sb3_gps, "__version__", sb3_gps.__version__ + ".post-test")
+    # The version the plan key holds (sb3_gps.algos.base reads it from sb3_gps._version, not from sb3_gps).
+    monkeypatch.setattr(base, "__version__", base.__version__ + ".post-test")
     _model(tmp_path)._initial_controllers()
     assert len(planner_calls) == n + 6
 

@@ -38,7 +38,7 @@ from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.policies import BasePolicy
 from stable_baselines3.common.type_aliases import GymEnv, MaybeCallback
 
-import sb3_gps
+from sb3_gps._version import __version__
 from sb3_gps.algos.array_store import ArrayStore
 from sb3_gps.algos.temperature import half_control_range, temperature_factor_for_action_std
 from sb3_gps.algos.v010_compat import CONTROLLER_GROUP, rename_attributes, upgrade_store
@@ -335,7 +335,7 @@ class GuidedPolicySearch(BaseAlgorithm):
             horizon=self.horizon,
             cost=cost_fingerprint(cost, dyn.nx, dyn.nu, x0),
             planner=canonical_json(planner.fingerprint()),
-            version=sb3_gps.__version__,
+            version=__version__,
         )
 
     def initial_controllers(self) -> list[LinearGaussianController]:
