@@ -9,7 +9,7 @@ export OMP_NUM_THREADS := 1
 export MUJOCO_GL ?= egl
 export SDL_VIDEODRIVER ?= offscreen
 
-.PHONY: demo test lint typecheck unit install clean bench bench-smoke
+.PHONY: demo test lint typecheck docs unit install clean bench bench-smoke
 
 $(PY):
 	$(PYTHON) -m venv $(VENV)
@@ -18,7 +18,7 @@ $(PY):
 $(STAMP): $(PY) setup.cfg pyproject.toml constraints.txt
 	$(PY) -m pip install -q --upgrade pip setuptools wheel
 	$(PY) -m pip install -q -c constraints.txt torch==2.13.0
-	$(PY) -m pip install -q -c constraints.txt -e '.[test,bench,ray]'
+	$(PY) -m pip install -q -c constraints.txt -e '.[test,bench,ray,docs]'
 	touch $(STAMP)
 
 install: $(STAMP)
@@ -32,10 +32,15 @@ lint: $(STAMP)
 typecheck: $(STAMP)
 	$(PY) -m mypy
 
-unit: $(STAMP)
-	$(PY) -m pytest -q tests
+# The documentation site (docs/, Sphinx + MyST), warnings as errors; the API reference is generated from the docstrings.
+docs: $(STAMP)
+	$(PY) -m sphinx -W --keep-going -b html docs docs/_build/html
 
-test: lint typecheck unit
+# The unit tests, and every ```python block of README.md and docs/ (Sybil, through the root conftest.py).
+unit: $(STAMP)
+	$(PY) -m pytest -q tests README.md docs
+
+test: lint typecheck docs unit
 
 bench: $(STAMP)
 	$(PY) benchmarks/bench_linearize.py
@@ -46,4 +51,4 @@ bench-smoke: $(STAMP)
 	$(PY) -m sb3_gps.bench report runs/bench
 
 clean:
-	rm -rf $(VENV) runs build *.egg-info
+	rm -rf $(VENV) runs build *.egg-info docs/_build docs/api/generated

@@ -41,9 +41,9 @@ def test_hopper_plan_hops_forward_and_stays_healthy():
 
 @pytest.mark.slow
 def test_demo_writes_logs_and_plot(tmp_path):
-    from sb3_gps.demo import run_demo
+    from sb3_gps.demo import run_planning_demo
 
-    summary = run_demo("Hopper-v5", 30, tmp_path)
+    summary = run_planning_demo("Hopper-v5", 30, tmp_path)
     assert summary["healthy_steps"] == 30
     assert list(tmp_path.glob("events.out.tfevents.*")), "no TensorBoard event file"
     assert (tmp_path / "trajectory.png").stat().st_size > 10_000

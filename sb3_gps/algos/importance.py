@@ -2,7 +2,7 @@
 
 Per condition ``c`` (initial state) the algorithm keeps a sample set ``S_c`` of trajectories, each drawn
 from one of the condition's *sampling distributions*: guiding DDP solutions ``pi_G`` (linear-Gaussian,
-soft-optimal, §5.2.2) and the policies ``pi_theta_k`` of earlier iterations. The policy minimizes
+soft-optimal, §5.2.2) and the policies ``pi_theta_k`` of earlier iterations. The policy minimizes::
 
     Phi(theta) = sum_c sum_t [ 1/Z_ct sum_i w_cit l(x_t^i, u_t^i) - w_r log Z_ct ]              (eq. 5.3)
 
@@ -13,23 +13,23 @@ same expression.
 
 Algorithm 1, line by line:
 
-1-2. Guiding distributions from MPC + soft iLQG (or demonstrations) per condition; ``n_samples`` guiding
-     samples (rollouts) each.
-3.   Pretraining: ``theta* = argmax sum_i log pi_theta(tau_i)`` over the guiding samples (L-BFGS on the
-     mean and log-std).
-4.   ``S`` = guiding samples plus ``policy_rollouts`` samples of ``pi_theta*``.
-6.   ``S_k`` = the guiding samples plus the ``max_active_samples`` others with the highest importance weights
-     under ``pi_theta*``.
-7.   L-BFGS on ``Phi`` twice: from ``theta*``, and from the parameters that maximize the log-likelihood of
-     the lowest-cost sample (started at ``theta*``); the lower ``Phi`` wins.
-8.   ``policy_rollouts`` samples of ``pi_theta_k`` are added.
-9.   Optionally (``adaptive_guiding``) the guiding distributions are re-optimized by soft DDP on
-     ``l - log pi_theta_k`` from the previous solution, and new guiding samples are drawn from them.
-10-17. ``J(theta_k)`` and ``J(theta*)`` are estimated by eq. 5.2 on ``S_k`` plus the new samples. If
-     ``theta_k`` is better it becomes ``theta*`` and ``w_r`` is divided by 10, else ``w_r`` is multiplied by
-     10 (clamped to ``[w_r_min, w_r_max] = [1e-6, 1e-2]``), and after ``resample_after`` (4) consecutive
-     failures new samples of ``pi_theta*`` are drawn.
-19.  The model's policy is ``pi_theta*`` after every iteration.
+* 1-2: Guiding distributions from MPC + soft iLQG (or demonstrations) per condition; ``n_samples`` guiding
+  samples (rollouts) each.
+* 3: Pretraining: ``theta* = argmax sum_i log pi_theta(tau_i)`` over the guiding samples (L-BFGS on the
+  mean and log-std).
+* 4: ``S`` = guiding samples plus ``policy_rollouts`` samples of ``pi_theta*``.
+* 6: ``S_k`` = the guiding samples plus the ``max_active_samples`` others with the highest importance weights
+  under ``pi_theta*``.
+* 7: L-BFGS on ``Phi`` twice: from ``theta*``, and from the parameters that maximize the log-likelihood of
+  the lowest-cost sample (started at ``theta*``); the lower ``Phi`` wins.
+* 8: ``policy_rollouts`` samples of ``pi_theta_k`` are added.
+* 9: Optionally (``adaptive_guiding``) the guiding distributions are re-optimized by soft DDP on
+  ``l - log pi_theta_k`` from the previous solution, and new guiding samples are drawn from them.
+* 10-17: ``J(theta_k)`` and ``J(theta*)`` are estimated by eq. 5.2 on ``S_k`` plus the new samples. If
+  ``theta_k`` is better it becomes ``theta*`` and ``w_r`` is divided by 10, else ``w_r`` is multiplied by
+  10 (clamped to ``[w_r_min, w_r_max] = [1e-6, 1e-2]``), and after ``resample_after`` (4) consecutive
+  failures new samples of ``pi_theta*`` are drawn.
+* 19: The model's policy is ``pi_theta*`` after every iteration.
 
 Ablations (used by the benchmark issue): ``regularized=False`` sets ``w_r = 0`` (eq. 5.2, the estimator of
 prior work); ``guided=False`` keeps the guiding samples out of the objective (no pretraining; the policy

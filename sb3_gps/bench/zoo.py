@@ -9,6 +9,8 @@ does not give are SB3's defaults (the dataclass defaults of :mod:`sb3_gps.bench.
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 from sb3_gps.bench.config import A2CHyperparams, PPOHyperparams, SACHyperparams
 
 ZOO_COMMITS = {
@@ -84,3 +86,35 @@ SAC_ZOO: dict[str, SACHyperparams] = {
     "Hopper-v5": SACHyperparams(n_timesteps=1_000_000, learning_starts=10_000),
     "Walker2d-v5": SACHyperparams(n_timesteps=1_000_000, learning_starts=10_000),
 }
+
+
+@dataclass(frozen=True)
+class PublishedScore:
+    """A trained agent's score in rl-baselines3-zoo's ``benchmark.md`` (deterministic policy, one run).
+
+    :param algo: the zoo's algorithm name.
+    :param zoo_env_id: the env the zoo trained on (the v3 envs; same rewards as v5 at default arguments).
+    :param mean_reward: mean episode return of the zoo's evaluation.
+    :param std_reward: its standard deviation over episodes.
+    :param n_timesteps: training env steps.
+    """
+
+    algo: str
+    zoo_env_id: str
+    mean_reward: float
+    std_reward: float
+    n_timesteps: int
+
+
+ZOO_BENCHMARK_COMMIT = "0088472b8cb622732bdbc4aa3d0d0abde86c67ed"
+"""The rl-baselines3-zoo commit of ``benchmark.md`` the scores below were copied from."""
+
+PUBLISHED_SCORES: dict[tuple[str, str], PublishedScore] = {
+    ("ppo", "Swimmer-v5"): PublishedScore("ppo", "Swimmer-v3", 281.561, 9.671, 1_000_000),
+    ("ppo", "Hopper-v5"): PublishedScore("ppo", "Hopper-v3", 2410.435, 10.026, 1_000_000),
+    ("ppo", "Walker2d-v5"): PublishedScore("ppo", "Walker2d-v3", 3478.798, 821.708, 1_000_000),
+    ("sac", "Swimmer-v5"): PublishedScore("sac", "Swimmer-v3", 345.568, 3.084, 1_000_000),
+    ("sac", "Hopper-v5"): PublishedScore("sac", "Hopper-v3", 2325.547, 1129.676, 1_000_000),
+    ("sac", "Walker2d-v5"): PublishedScore("sac", "Walker2d-v3", 3863.203, 254.347, 1_000_000),
+}
+"""``(algo, our env id) -> score`` of the zoo's trained agents, the reference a new user compares with."""

@@ -637,15 +637,15 @@ class LocomotionCost(BaseCost):
         Indices are looked up from the model's joints; barrier ranges come from the env's own health
         check (:func:`gym_health_ranges`). Every ``None`` argument takes the documented default:
 
-        ============  ======  ====  ======  ======  =====  =======  ============================
+        ============  ======  ====  ======  ======  =====  =======  ==============================================
         env           v*      w_v   w_u     h*      w_h    posture  barriers (margin)
-        ============  ======  ====  ======  ======  =====  =======  ============================
+        ============  ======  ====  ======  ======  =====  =======  ==============================================
         Swimmer       1.0     1     1e-4    --      --     0.1      --  (posture = heading)
-        Hopper        1.5     1     1e-3    1.25    1      1      z > 0.7 (0.2), |pitch| < 0.2 (0.1)
-        Walker2d      1.8     1     0.1     1.25    10     3      0.8 < z < 2 (0.2), |pitch| < 1 (0.5)
-        HalfCheetah   3.0     1     0.1     --      --     --     |pitch| < 1 (0.5)  (our own, no gym check)
-        Humanoid      1.0     1     0.1     1.4     1      --     1 < z < 2 (0.2); upright w_up = 10
-        ============  ======  ====  ======  ======  =====  =======  ============================
+        Hopper        1.5     1     1e-3    1.25    1      1        ``z > 0.7 (0.2), |pitch| < 0.2 (0.1)``
+        Walker2d      1.8     1     0.1     1.25    10     3        ``0.8 < z < 2 (0.2), |pitch| < 1 (0.5)``
+        HalfCheetah   3.0     1     0.1     --      --     --       ``|pitch| < 1 (0.5)`` (our own, no gym check)
+        Humanoid      1.0     1     0.1     1.4     1      --       1 < z < 2 (0.2); upright w_up = 10
+        ============  ======  ====  ======  ======  =====  =======  ==============================================
 
         Why: ``v*`` sits a little above each task's goal (Swimmer >= 0.3, Hopper >= 1.2, Walker2d >= 1.5
         m/s) because a squared velocity error settles slightly below its target. Swimmer's is far above

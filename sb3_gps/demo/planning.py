@@ -1,4 +1,4 @@
-"""The main job of ``make demo``: plan a locomotion trajectory distribution on a stock MuJoCo env.
+"""``python -m sb3_gps.demo plan``: plan a locomotion trajectory distribution on a stock MuJoCo env.
 
 Pipeline: the env's own initial state (no reset noise) -> short-horizon MPC finds a gait -> full-horizon
 soft iLQG builds the linear-Gaussian distribution around it -> the actions are replayed through the
@@ -7,17 +7,14 @@ real ``env.step`` to read the env's own health verdict, velocity and stock rewar
 Outputs in ``--out``: TensorBoard scalars (per-step velocity, height, pitch, cost; summary numbers), a
 CSV of the same, a PNG plot and, when offscreen rendering works, a GIF of the motion.
 
-Run: ``python -m sb3_gps.demo [--env Hopper-v5] [--T 500] [--out runs/demo]``.
+Run: ``python -m sb3_gps.demo plan [--env Hopper-v5] [--T 500] [--out runs/demo-plan]``.
 """
 
 from __future__ import annotations
 
-import argparse
 import logging
-import os
 import time
 from pathlib import Path
-from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -25,11 +22,12 @@ from stable_baselines3.common.logger import configure
 
 from sb3_gps.costs import LocomotionCost
 from sb3_gps.costs.locomotion import gym_health_ranges
+from sb3_gps.demo.rendering import render_states_gif
 from sb3_gps.dynamics import MujocoDynamics
 from sb3_gps.evaluation import EnvReplay, replay_in_env
 from sb3_gps.trajopt.planner import PlannedTrajectory, TrajectoryPlanner
 
-logger = logging.getLogger("sb3_gps.demo")
+logger = logging.getLogger(__name__)
 
 
 def _plot(path: Path, env_id: str, replay: EnvReplay, costs: np.ndarray, dt: float) -> None:
@@ -65,29 +63,7 @@ def _plot(path: Path, env_id: str, replay: EnvReplay, costs: np.ndarray, dt: flo
     plt.close(fig)
 
 
-def _render_gif(path: Path, env_id: str, states: np.ndarray, every: int = 5) -> bool:
-    """Render every ``every``-th state offscreen; returns False where no GL context is available."""
-    try:
-        import mujoco
-        from PIL import Image
-
-        env: Any = gym.make(env_id, render_mode="rgb_array", width=320, height=240)
-        env.reset(seed=0)
-        u = env.unwrapped
-        frames = []
-        for x in states[::every]:
-            u.set_state(x[: u.model.nq], x[u.model.nq : u.model.nq + u.model.nv])
-            mujoco.mj_forward(u.model, u.data)
-            frames.append(Image.fromarray(env.render()))
-        env.close()
-        frames[0].save(path, save_all=True, append_images=frames[1:], duration=int(1000 * u.dt * every), loop=0)
-        return True
-    except Exception as exc:  # rendering is a nicety: a headless machine without EGL must not fail the demo
-        logger.warning("rendering skipped (%s: %s)", type(exc).__name__, exc)
-        return False
-
-
-def run_demo(env_id: str, T: int, out: Path) -> dict[str, float]:
+def run_planning_demo(env_id: str, T: int, out: Path) -> dict[str, float]:
     """Plan, replay and log; returns the summary numbers.
 
     :param env_id: a Gymnasium MuJoCo env id with a :meth:`LocomotionCost.for_env` default.
@@ -133,37 +109,7 @@ def run_demo(env_id: str, T: int, out: Path) -> dict[str, float]:
     sb3_logger.dump(step=T)
     sb3_logger.close()
     _plot(out / "trajectory.png", env_id, replay, per_step, dyn.dt)
-    _render_gif(out / "trajectory.gif", env_id, plan.X)
+    render_states_gif(out / "trajectory.gif", env_id, plan.X)
     np.savez(out / "trajectory.npz", X=plan.X, U=plan.U, x0=x0)
     dyn.close()
     return summary
-
-
-def main(argv: list[str] | None = None) -> None:
-    """Command-line entry point.
-
-    :param argv: arguments (defaults to ``sys.argv``).
-    """
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--env", default="Hopper-v5")
-    parser.add_argument("--T", type=int, default=500)
-    parser.add_argument("--out", type=Path, default=Path("runs/demo"))
-    args = parser.parse_args(argv)
-    os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
-    logging.basicConfig(level=logging.INFO, format="%(levelname)s %(name)s: %(message)s")
-    s = run_demo(args.env, args.T, args.out)
-    ok = s["healthy_steps"] == args.T
-    print(
-        f"\n{args.env}, T={args.T}, from the env's initial state:\n"
-        f"  cost: MPC {s['mpc_cost']:.2f} -> soft iLQG {s['refined_cost']:.2f}\n"
-        f"  mean forward velocity {s['mean_x_velocity']:.3f} m/s, stock return {s['stock_return']:.1f}\n"
-        f"  env health checks: {int(s['healthy_steps'])}/{args.T} steps healthy ({'PASS' if ok else 'FAIL'})\n"
-        f"  wall time: MPC {s['mpc_seconds']:.1f} s, soft iLQG {s['refine_seconds']:.1f} s, "
-        f"total {s['wall_seconds']:.1f} s\n"
-        f"  replay through env.step matches the planned states to {s['max_replay_state_error']:.1e}\n"
-        f"  TensorBoard logs, trajectory.png and trajectory.gif in {args.out}/"
-    )
-
-
-if __name__ == "__main__":
-    main()

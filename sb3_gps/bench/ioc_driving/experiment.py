@@ -1,8 +1,8 @@
 """The driving experiment's driver: :func:`run` (the steps of the package docstring), its options and command.
 
-It puts the pieces together, per style: demos (:mod:`.demos`), the linear and GP learners (:mod:`.learners`), the
-GP noise's cross-validation (:mod:`.cross_validation`), the holdout paths, then the checks and tables
-(:mod:`.results`) and the figures (:mod:`.figures`).
+It puts the pieces together, per style: demos (:mod:`~sb3_gps.bench.ioc_driving.demos`), the linear and GP
+learners (:mod:`.learners`), the GP noise's cross-validation (:mod:`.cross_validation`), the holdout paths, then
+the checks and tables (:mod:`.results`) and the figures (:mod:`.figures`).
 """
 
 from __future__ import annotations

@@ -1,0 +1,5 @@
+"""``python -m sb3_gps.demo``."""
+
+from sb3_gps.demo.cli import main
+
+main()
