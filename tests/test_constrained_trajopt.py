@@ -259,3 +259,26 @@ def test_covariance_pass_adds_the_dynamics_noise_to_the_state_covariances_only()
         S = G @ Sigma @ G.T + F[t]
         np.testing.assert_allclose(noisy.state_cov[t + 1], S, rtol=1e-10, atol=1e-12)
     assert np.all(np.linalg.eigvalsh(noisy.state_cov[1:] - quiet.state_cov[1:]) > 0.0)
+
+
+def test_gaussian_kl_to_precision_matches_the_covariance_form_and_never_raises():
+    from sb3_gps.trajopt.policy_kl import gaussian_kl_to_precision
+
+    rng = np.random.default_rng(3)
+    d, n = 3, 5
+    A = rng.standard_normal((n, d, d))
+    B = rng.standard_normal((n, d, d))
+    Cp = A @ np.swapaxes(A, 1, 2) + 0.1 * np.eye(d)
+    Cq = B @ np.swapaxes(B, 1, 2) + 0.1 * np.eye(d)
+    mp, mq = rng.standard_normal((n, d)), rng.standard_normal((n, d))
+    np.testing.assert_allclose(
+        gaussian_kl_to_precision(mp, Cp, mq, np.linalg.inv(Cq)), gaussian_kl(mp, Cp, mq, Cq), rtol=1e-10
+    )
+    # A precision that is not positive definite, and a collapsed policy covariance, give NaN where the
+    # covariance form raises LinAlgError.
+    bad = np.linalg.inv(Cq)
+    bad[1] = -bad[1]
+    Cp_bad = Cp.copy()
+    Cp_bad[2] = 0.0
+    kl = gaussian_kl_to_precision(mp, Cp_bad, mq, bad)
+    assert np.isnan(kl[1]) and np.isnan(kl[2]) and np.all(np.isfinite(kl[[0, 3, 4]]))

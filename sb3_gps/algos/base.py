@@ -43,7 +43,7 @@ from sb3_gps.algos.array_store import ArrayStore
 from sb3_gps.algos.temperature import half_control_range, temperature_factor_for_action_std
 from sb3_gps.algos.v010_compat import CONTROLLER_GROUP, rename_attributes, upgrade_store
 from sb3_gps.costs.base import Cost, ScaledCost
-from sb3_gps.costs.locomotion import LocomotionCost
+from sb3_gps.costs.stock import COST_CHOICES, default_cost
 from sb3_gps.dynamics.base import Array
 from sb3_gps.dynamics.mujoco import MujocoDynamics
 from sb3_gps.policies.feedback import PolicyOnStates
@@ -97,8 +97,13 @@ class GuidedPolicySearch(BaseAlgorithm):
     :param conditions: explicit initial states ``[n, nx]``, or ``None``.
     :param condition_seed: first reset seed of the conditions (default 0; evaluate on other seeds).
     :param horizon: trajectory length ``T`` (default 500, as the thesis).
-    :param cost: the trajectory cost; ``LocomotionCost.for_env(env id)`` if ``None``. Any
-        :class:`~sb3_gps.costs.base.Cost` works, e.g. one learned by :class:`~sb3_gps.ioc.LocalIOC`.
+    :param cost: the trajectory cost: any :class:`~sb3_gps.costs.base.Cost` (e.g. one learned by
+        :class:`~sb3_gps.ioc.LocalIOC`), ``"locomotion"`` (``LocomotionCost.for_env(env id)``), ``"stock"``
+        (:class:`~sb3_gps.costs.stock.StockRewardCost`, minus the env's own reward), or ``None`` (default):
+        the locomotion cost on Swimmer, Hopper, Walker2d, HalfCheetah, Humanoid and the envs
+        ``LocomotionCost.for_env`` recognizes, the stock-reward cost on the other stock v5 envs (Ant,
+        HumanoidStandup, InvertedPendulum, InvertedDoublePendulum, Pusher, Reacher); see
+        :func:`~sb3_gps.costs.stock.default_cost`.
     :param demonstrations: optional ``(X[T + 1, nx], U[T, nu])`` per condition to start from instead of
         MPC (their first states become the conditions).
     :param temperature: cost scale: the trajectory objectives use ``cost / temperature``, so the soft
@@ -146,7 +151,7 @@ class GuidedPolicySearch(BaseAlgorithm):
         conditions: Array | None = None,
         condition_seed: int = 0,
         horizon: int = 500,
-        cost: Cost | None = None,
+        cost: Cost | str | None = None,
         demonstrations: Sequence[Demonstration] | None = None,
         temperature: float | None = None,
         initial_action_std: float = 0.1,
@@ -166,6 +171,10 @@ class GuidedPolicySearch(BaseAlgorithm):
             raise ValueError(f"n_conditions must be >= 1, got {n_conditions}")
         if horizon < 2:
             raise ValueError(f"horizon must be >= 2, got {horizon}")
+        if isinstance(cost, str) and cost not in COST_CHOICES:
+            raise ValueError(f"cost must be a Cost, None or one of {COST_CHOICES}, got {cost!r}")
+        if cost is not None and not isinstance(cost, (str, Cost)):
+            raise TypeError(f"cost must follow the Cost protocol, got {type(cost).__name__}")
         if temperature is not None and not (temperature > 0.0 and np.isfinite(temperature)):
             raise ValueError(f"temperature must be positive and finite, got {temperature}")
         if not 0.0 < initial_action_std:
@@ -190,7 +199,7 @@ class GuidedPolicySearch(BaseAlgorithm):
         self.n_conditions = int(n_conditions)
         self.condition_seed = int(condition_seed)
         self.horizon = int(horizon)
-        self.cost = cost
+        self.cost: Cost | str | None = cost
         self.auto_temperature = temperature is None
         self.temperature = 1.0 if temperature is None else float(temperature)
         self.initial_action_std = float(initial_action_std)
@@ -239,10 +248,8 @@ class GuidedPolicySearch(BaseAlgorithm):
             raise TypeError("GPS needs a DummyVecEnv-wrapped env (a plain env or env id is wrapped so)")
         self.dynamics = MujocoDynamics.from_env(gym_env, n_threads=self.n_threads)
         env_id = gym_env.unwrapped.spec.id if gym_env.unwrapped.spec is not None else None
-        if self.cost is None:
-            if env_id is None:
-                raise ValueError("the env has no registered id; pass cost= explicitly")
-            self.cost = LocomotionCost.for_env(env_id)
+        if self.cost is None or isinstance(self.cost, str):
+            self.cost = default_cost(gym_env, self.cost, n_threads=self.n_threads)
         self.env_id = env_id
         self.conditions = self._make_conditions()
 
@@ -274,7 +281,7 @@ class GuidedPolicySearch(BaseAlgorithm):
         return self.dynamics
 
     def _cost(self) -> Cost:
-        if self.cost is None:
+        if self.cost is None or isinstance(self.cost, str):
             raise RuntimeError("the model has no cost")
         return self.cost
 

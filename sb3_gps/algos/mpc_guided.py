@@ -56,7 +56,7 @@ from sb3_gps.algos.temperature import temperature_factor_for_covariances
 from sb3_gps.dynamics.base import Array
 from sb3_gps.evaluation import forward_position_index
 from sb3_gps.policies.gaussian_mlp import GaussianMlpPolicy
-from sb3_gps.trajopt.policy_kl import PolicyKLPenalty, gaussian_kl
+from sb3_gps.trajopt.policy_kl import PolicyKLPenalty, gaussian_kl_to_precision
 from sb3_gps.trajopt.teacher import ReplanningTeacher, TeacherSettings, TeacherTimings, guiding_penalty
 
 logger = logging.getLogger(__name__)
@@ -331,18 +331,26 @@ class MPCGuidedGPS(GuidedPolicySearch):
         return fit
 
     def _policy_kl(self, episodes: list[Episode]) -> float:
-        """Mean KL(pi(u | x) || teacher(u | x)) over the episodes' labelled states."""
+        """Mean KL(pi(u | x) || teacher(u | x)) over the episodes' labelled states whose KL is finite, or NaN
+        when none is (a collapsed policy std or a label precision too large to be definite in floating point;
+        :meth:`_dual_step` then keeps lambda)."""
         obs = np.concatenate([ep.obs for ep in episodes])
         if obs.shape[0] == 0:
             return 0.0
         mean = np.concatenate([ep.mean for ep in episodes])
-        cov = np.linalg.inv(np.concatenate([ep.precision for ep in episodes]))
+        precision = np.concatenate([ep.precision for ep in episodes])
         mu_pi = self.policy.mean_numpy(obs)
-        return float(np.mean(gaussian_kl(mu_pi, self.policy.action_covariance(), mean, cov)))
+        kl = gaussian_kl_to_precision(mu_pi, self.policy.action_covariance(), mean, precision)
+        finite = np.isfinite(kl)
+        if not np.all(finite):
+            logger.warning("MPCGuidedGPS: %d of %d labels have no finite policy KL", int(np.sum(~finite)), kl.size)
+        return float(np.mean(kl[finite])) if np.any(finite) else float("nan")
 
     def _dual_step(self, lam: float, kl: float) -> float:
         """Dual ascent on ``log lambda`` with a bounded step: ``log2 lambda += eta * clip(log10(KL / kl_target),
         -1, 1)``, within ``[lambda_min, lambda_max]`` (see the module docstring)."""
+        if not np.isfinite(kl):
+            return lam
         ratio = max(kl, 1e-12) / self.kl_target
         step = self.dual_step_size * float(np.clip(np.log10(ratio), -1.0, 1.0))
         return float(np.clip(lam * 2.0**step, self.lambda_min, self.lambda_max))

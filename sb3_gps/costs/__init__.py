@@ -1,4 +1,4 @@
-"""Trajectory costs: the :class:`Cost` protocol, sums/scaling, quadratic and locomotion costs."""
+"""Trajectory costs: the :class:`Cost` protocol, sums/scaling, quadratic, locomotion and stock-reward costs."""
 
 from sb3_gps.costs.base import BaseCost, Cost, CostDerivatives, ScaledCost, SumCost, check_trajectory
 from sb3_gps.costs.locomotion import (
@@ -10,20 +10,34 @@ from sb3_gps.costs.locomotion import (
     qpos_tangent_indices,
 )
 from sb3_gps.costs.quadratic import QuadraticCost, StateDiff
+from sb3_gps.costs.stock import (
+    COST_CHOICES,
+    LOCOMOTION_ENVS,
+    STOCK_ENVS,
+    StockRewardCost,
+    default_cost,
+    stock_env_family,
+)
 
 __all__ = [
     "BarrierTerm",
     "BaseCost",
+    "COST_CHOICES",
     "Cost",
     "CostDerivatives",
     "HealthRanges",
+    "LOCOMOTION_ENVS",
     "LocomotionCost",
     "PostureTerm",
     "QuadraticCost",
+    "STOCK_ENVS",
     "ScaledCost",
     "StateDiff",
+    "StockRewardCost",
     "SumCost",
     "check_trajectory",
+    "default_cost",
     "gym_health_ranges",
     "qpos_tangent_indices",
+    "stock_env_family",
 ]

@@ -187,3 +187,31 @@ def gaussian_kl(mean_p: Array, cov_p: Array, mean_q: Array, cov_q: Array) -> Arr
     logdet_q = 2.0 * np.sum(np.log(np.diagonal(Lq, axis1=-2, axis2=-1)), axis=-1)
     logdet_p = 2.0 * np.sum(np.log(np.diagonal(Lp, axis1=-2, axis2=-1)), axis=-1)
     return 0.5 * (trace + np.sum(sol**2, axis=-1) - d + logdet_q - logdet_p)
+
+
+def gaussian_kl_to_precision(mean_p: Array, cov_p: Array, mean_q: Array, precision_q: Array) -> Array:
+    """``KL(N(mean_p, cov_p) || N(mean_q, precision_q^{-1}))`` from q's precision, batched over leading dims.
+
+    Labels carry precisions; inverting a precision of 1e19 to a covariance first loses its definiteness in
+    floating point, so this form never inverts. It never raises either: an element whose ``cov_p`` or
+    ``precision_q`` is not positive definite (a non-positive determinant) or not finite gives NaN, for
+    the caller to leave out.
+
+    :param mean_p: ``[..., d]``.
+    :param cov_p: ``[..., d, d]``.
+    :param mean_q: ``[..., d]``.
+    :param precision_q: ``[..., d, d]``.
+    :return: ``[...]`` (nats).
+    """
+    d = mean_p.shape[-1]
+    lead = np.broadcast_shapes(mean_p.shape[:-1], cov_p.shape[:-2], mean_q.shape[:-1], precision_q.shape[:-2])
+    P = np.broadcast_to(precision_q, lead + (d, d))
+    S = np.broadcast_to(cov_p, lead + (d, d))
+    diff = np.broadcast_to(mean_q - mean_p, lead + (d,))
+    with np.errstate(all="ignore"):
+        sign_p, logdet_prec_q = np.linalg.slogdet(P)
+        sign_s, logdet_p = np.linalg.slogdet(S)
+        trace = np.einsum("...ij,...ji->...", P, S)
+        quad = np.einsum("...i,...ij,...j->...", diff, P, diff)
+        kl = 0.5 * (trace + quad - d - logdet_prec_q - logdet_p)
+    return np.where((sign_p > 0) & (sign_s > 0) & np.isfinite(kl), kl, np.nan)
