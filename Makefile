@@ -42,8 +42,10 @@ unit: $(STAMP)
 
 test: lint typecheck docs unit
 
+# Linearization against raw physics; then one T = 500 plan of each thesis model against full-horizon linearizations.
 bench: $(STAMP)
 	$(PY) benchmarks/bench_linearize.py
+	$(PY) benchmarks/bench_planning.py
 
 # The benchmark CLI's smoke suite (every GPS class + PPO, a few iterations on Swimmer-v5) and its report.
 bench-smoke: $(STAMP)

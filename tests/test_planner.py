@@ -48,3 +48,36 @@ def test_demo_writes_logs_and_plot(tmp_path):
     assert list(tmp_path.glob("events.out.tfevents.*")), "no TensorBoard event file"
     assert (tmp_path / "trajectory.png").stat().st_size > 10_000
     assert (tmp_path / "progress.csv").exists()
+
+
+def test_planner_settings_reach_the_solvers_and_the_fingerprint():
+    from sb3_gps.dynamics.analytic import PendulumDynamics
+    from sb3_gps.trajopt.planner import THESIS_WALKER_SETTINGS
+
+    dyn = PendulumDynamics()
+    cost = LocomotionCost.for_env("Hopper-v5")  # only carried, never evaluated here
+    base = TrajectoryPlanner(dyn, cost)
+    assert base.mpc.replan_every == 1 and base.mpc.warm_start_mu is None
+    changed = {
+        "mpc_replan_every": 4,
+        "mpc_warm_start_mu": 1e-3,
+        "refine_tolerance": 1e-2,
+    }
+    for name, value in changed.items():
+        other = TrajectoryPlanner(dyn, cost, **{name: value})
+        assert other.fingerprint() != base.fingerprint(), f"{name} is not in the plan cache key"
+    p = TrajectoryPlanner(dyn, cost, **changed)
+    assert p.mpc.replan_every == 4 and p.mpc.warm_start_mu == 1e-3
+    assert p.refiner.settings.tol_rel_cost == 1e-2
+    assert p.mpc.ilqg_settings.tol_rel_cost == 1e-3  # the MPC windows keep their own tolerance
+    # for_env: the stock envs keep the defaults; the thesis models get theirs.
+    assert TrajectoryPlanner.env_settings("Hopper-v5") == {}
+    assert TrajectoryPlanner.env_settings("Walker2d-v5") == {}
+    assert TrajectoryPlanner.env_settings("Swimmer-v5") == {"refine_iterations": 100}
+    assert TrajectoryPlanner.env_settings("sb3_gps/ThesisHopper-v0") == {}
+    assert TrajectoryPlanner.env_settings("sb3_gps/ThesisWalker2d-v0") == THESIS_WALKER_SETTINGS
+    thesis = TrajectoryPlanner.for_env("sb3_gps/ThesisWalker2d-v0", dyn, cost)
+    assert thesis.mpc.replan_every == THESIS_WALKER_SETTINGS["mpc_replan_every"] > 1
+    assert thesis.mpc.iterations_per_step == THESIS_WALKER_SETTINGS["mpc_iterations"]
+    assert thesis.mpc.horizon == THESIS_WALKER_SETTINGS["mpc_horizon"]
+    assert thesis.mpc.warm_start_mu == THESIS_WALKER_SETTINGS["mpc_warm_start_mu"]

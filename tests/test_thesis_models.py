@@ -85,3 +85,16 @@ def test_motor_noise_scale_and_seeding():
     np.testing.assert_array_equal(noises[0], noises[1])
     with pytest.raises(ValueError, match="motor_noise >= 0"):
         MotorNoise(-0.1, 1.0, 2)
+
+
+def test_thesis_walker_cost_aims_above_the_thesis_velocity():
+    from sb3_gps.costs import LocomotionCost
+    from sb3_gps.costs.locomotion import THESIS_WALKER_TARGET_VELOCITY
+
+    assert THESIS_WALKER_TARGET_VELOCITY > 2.1  # the thesis' v*; a squared error settles below its target
+    assert LocomotionCost.for_env("sb3_gps/ThesisWalker2d-v0").target_velocity == THESIS_WALKER_TARGET_VELOCITY
+    env = gym.make("sb3_gps/ThesisWalker2d-v0")
+    assert LocomotionCost.for_env(env).target_velocity == THESIS_WALKER_TARGET_VELOCITY
+    env.close()
+    assert LocomotionCost.for_env("Walker2d-v5").target_velocity == 1.8
+    assert LocomotionCost.for_env("sb3_gps/ThesisWalker2d-v0", target_velocity=2.0).target_velocity == 2.0

@@ -15,7 +15,7 @@ import pytest
 from sb3_gps.costs.base import CostDerivatives
 from sb3_gps.dynamics.analytic import LinearDynamics, PendulumDynamics
 from sb3_gps.dynamics.base import Array, FeedbackPolicy
-from sb3_gps.trajopt import ILQG, MPC, LinearGaussianController, box_qp
+from sb3_gps.trajopt import ILQG, MPC, ILQGSettings, LinearGaussianController, box_qp
 
 
 # ---------------------------------------------------------------------------------------------- helpers
@@ -563,3 +563,103 @@ def test_mpc_swings_up_the_pendulum() -> None:
     np.testing.assert_allclose(res.costs, pendulum_cost().value(res.X, res.U))
     # The executed trajectory is what the dynamics produce from the executed controls.
     np.testing.assert_allclose(dyn.rollout(np.zeros(2), res.U), res.X, atol=1e-10)
+
+
+# ------------------------------------------------------------------------------- MPC with replan_every
+def test_mpc_replan_every_one_is_the_every_step_loop() -> None:
+    """``replan_every=1`` (the default) is bit for bit the loop MPC ran before it had the option: replan at
+    every step from the previous plan shifted by one, act with its first control."""
+    dyn = PendulumDynamics()
+    cost = pendulum_cost()
+    mpc = MPC(dyn, cost, horizon=30, iterations_per_step=3, initial_iterations=20)
+    assert mpc.replan_every == 1
+    res = mpc.run(np.zeros(2), 40)
+    opt = ILQG(dyn, cost)
+    plan, x, U = np.zeros((30, 1)), np.zeros(2), []
+    for t in range(40):
+        sol = opt.solve(x, plan, max_iter=20 if t == 0 else 3, compute_controller=False)
+        plan = np.concatenate([sol.U[1:], sol.U[-1:]], axis=0)
+        U.append(sol.U[0])
+        x = dyn.step(x, sol.U[0])
+    assert np.array_equal(res.U, np.array(U))
+    assert np.all(res.iterations > 0)
+
+
+def _lq_regulator() -> tuple[LinearDynamics, QuadCost, Array]:
+    """A double integrator with an LQR cost whose final weight is the infinite-horizon Riccati solution, so
+    that every window's optimal policy is the same stationary ``u = -K x`` whatever its horizon."""
+    from scipy.linalg import solve_discrete_are
+
+    dt = 0.1
+    A = np.array([[1.0, dt, 0.0, 0.0], [0.0, 1.0, 0.0, 0.0], [0.0, 0.0, 1.0, dt], [0.0, 0.0, 0.0, 1.0]])
+    B = np.array([[0.0, 0.0], [dt, 0.0], [0.0, 0.0], [0.0, dt]])
+    Q, R = np.eye(4), 0.1 * np.eye(2)
+    P = solve_discrete_are(A, B, Q, R)
+    K = np.linalg.solve(R + B.T @ P @ B, B.T @ P @ A)
+    return LinearDynamics(A, B), QuadCost(Q, R, Qf=P), K
+
+
+def _drive(mpc: MPC, x0: Array, W: Array) -> tuple[Array, Array]:
+    """Act with a fresh MPC policy along ``x_{t+1} = f(x_t, u_t) + w_t`` (disturbances the plans do not
+    foresee); the visited states and controls."""
+    policy = mpc.policy(W.shape[0])
+    X, U = [x0], []
+    for t, w in enumerate(W):
+        u = policy.act(t, X[-1])
+        U.append(u)
+        X.append(mpc.dynamics.step(X[-1], u) + w)
+    return np.array(X), np.array(U)
+
+
+def test_mpc_replan_every_acts_with_the_plans_feedback() -> None:
+    """On exact linear dynamics with a quadratic cost (iLQG's first step is the exact LQR solution, and the
+    windows' policy is the stationary LQR law), acting with the last plan's feedback between replans gives
+    the trajectory of replanning at every step, also when disturbances push the state off each plan."""
+    dyn, cost, K = _lq_regulator()
+    settings = ILQGSettings(mu_init=0.0)
+    x0 = np.array([1.0, 0.0, -0.5, 0.3])
+    W = 0.05 * np.random.default_rng(0).standard_normal((24, 4))
+    every = MPC(dyn, cost, horizon=12, iterations_per_step=3, initial_iterations=3, ilqg_settings=settings)
+    X1, U1 = _drive(every, x0, W)
+    np.testing.assert_allclose(U1, -np.einsum("ij,tj->ti", K, X1[:-1]), atol=1e-6)  # the known answer
+    for r in (2, 4, 12):
+        mpc = MPC(dyn, cost, horizon=12, iterations_per_step=3, initial_iterations=3, ilqg_settings=settings,
+                  replan_every=r)
+        Xr, Ur = _drive(mpc, x0, W)
+        np.testing.assert_allclose(Ur, U1, atol=1e-6)
+        np.testing.assert_allclose(Xr, X1, atol=1e-6)
+    # The feedback is what does it: the first plan's open-loop controls differ from the replanned ones.
+    res = ILQG(dyn, cost, settings).solve(x0, np.zeros((12, 2)), max_iter=3, compute_controller=False)
+    assert np.max(np.abs(res.U[1:4] - U1[1:4])) > 1e-3
+    # Replanning counts: only every r-th step runs iLQG.
+    mpc4 = MPC(dyn, cost, horizon=12, iterations_per_step=3, initial_iterations=3, ilqg_settings=settings,
+               replan_every=4)
+    run = mpc4.run(x0, 24)
+    assert np.flatnonzero(run.iterations).tolist() == list(range(0, 24, 4))
+
+
+def test_mpc_replan_every_rejects_bad_values() -> None:
+    dyn = PendulumDynamics()
+    for bad in (0, -1, 2.5, 61, True):
+        with pytest.raises(ValueError, match="replan_every"):
+            MPC(dyn, pendulum_cost(), horizon=60, replan_every=bad)
+    with pytest.raises(ValueError, match="warm_start_mu"):
+        MPC(dyn, pendulum_cost(), horizon=60, warm_start_mu=-1.0)
+    with pytest.raises(ValueError, match="fd_fresh_steps"):
+        MPC(dyn, pendulum_cost(), horizon=60, fd_fresh_steps=61)
+
+
+def test_mpc_fd_fresh_steps_reuses_window_jacobians() -> None:
+    """With ``fd_fresh_steps`` only each window's head is linearized afresh; on linear dynamics (constant
+    Jacobians) the reused ones are exact, so the run is that of full linearizations."""
+    dyn, cost, _ = _lq_regulator()
+    settings = ILQGSettings(mu_init=0.0)
+    x0 = np.array([1.0, 0.0, -0.5, 0.3])
+    kw = {"horizon": 12, "iterations_per_step": 3, "initial_iterations": 3, "ilqg_settings": settings,
+          "replan_every": 2}
+    full = MPC(dyn, cost, **kw).run(x0, 20)
+    mpc = MPC(dyn, cost, fd_fresh_steps=3, **kw)
+    cached = mpc.run(x0, 20)
+    np.testing.assert_allclose(cached.U, full.U, atol=1e-9)
+    cache = mpc.jacobian_cache
+    assert cache is not None and cache.reused_rows > 0 and cache.fresh_rows < 10 * 12

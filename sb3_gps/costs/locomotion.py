@@ -24,7 +24,7 @@ tangent deviations ``dx = [dqpos (nv, as mj_differentiatePos), dqvel (nv), dact 
 from __future__ import annotations
 
 from collections.abc import Sequence
-from typing import TYPE_CHECKING, NamedTuple
+from typing import TYPE_CHECKING, Any, NamedTuple
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -233,6 +233,20 @@ def _check_finite(name: str, value: float, nonneg: bool = True) -> float:
     if not np.isfinite(value) or (nonneg and value < 0.0):
         raise ValueError(f"{name} must be a finite{' non-negative' if nonneg else ''} number, got {value}")
     return value
+
+
+THESIS_WALKER_TARGET_VELOCITY = 2.3
+"""``v*`` of the thesis walker's cost (``sb3_gps/ThesisWalker2d-v0``), above the thesis' 2.1 m/s (see
+:meth:`LocomotionCost.for_env`)."""
+
+
+def _is_thesis_model(env: Any) -> bool:
+    """Whether ``env`` (an id or an env; never a bare ``MjModel``) is one of the thesis models."""
+    if isinstance(env, str):
+        return "Thesis" in env
+    from sb3_gps.envs.thesis_models import _ThesisModel
+
+    return isinstance(getattr(env, "unwrapped", env), _ThesisModel)
 
 
 class LocomotionCost(BaseCost):
@@ -643,6 +657,7 @@ class LocomotionCost(BaseCost):
         Swimmer       1.0     1     1e-4    --      --     0.1      --  (posture = heading)
         Hopper        1.5     1     1e-3    1.25    1      1        ``z > 0.7 (0.2), |pitch| < 0.2 (0.1)``
         Walker2d      1.8     1     0.1     1.25    10     3        ``0.8 < z < 2 (0.2), |pitch| < 1 (0.5)``
+        ThesisWalker  2.3     1     0.1     1.25    10     3        as Walker2d (``sb3_gps/ThesisWalker2d-v0``)
         HalfCheetah   3.0     1     0.1     --      --     --       ``|pitch| < 1 (0.5)`` (our own, no gym check)
         Humanoid      1.0     1     0.1     1.4     1      --       1 < z < 2 (0.2); upright w_up = 10
         ============  ======  ====  ======  ======  =====  =======  ==============================================
@@ -652,6 +667,10 @@ class LocomotionCost(BaseCost):
         it (1.0): its viscous gait is found by long full-horizon iLQG runs, and with ``v* = 0.4`` the
         gradient ``2 (v - v*)`` near the achievable speed is too weak to push past 0.25 m/s in 150
         iterations (1.0 reached 0.32 m/s, measured). Swimmer's posture term holds the heading at 0.
+        The thesis walker (``sb3_gps/ThesisWalker2d-v0``, an id or an env; a bare ``MjModel`` cannot be told
+        from the stock one) aims at the thesis' 2.1 m/s: its ``v* = 2.3`` sits above it for the same reason;
+        planned from reset seed 0 (``benchmarks/bench_planning.py``) the nominal walks at 2.19 m/s, healthy for
+        all 500 steps, where ``v* = 1.8`` gave 1.63 m/s.
         Walker2d's weights follow MuJoCo MPC's walker task (height 10, torso rotation 3, speed 1, control
         0.1): with Hopper-like weights (``w_u = 1e-3``, ``w_h = 1``, posture 1, ``v* = 2``) MPC ran at
         2-4 m/s with a flailing, pitching torso and fell within 230-370 steps in every variant we tried;
@@ -722,6 +741,8 @@ class LocomotionCost(BaseCost):
             v_star, w_u, h_star, w_h, w_post = 3.0, 0.1, 0.0, 0.0, 0.0
         else:  # Humanoid
             v_star, w_u, h_star, w_h, w_post = 1.0, 0.1, 1.4, 1.0, 0.0
+        if family == "Walker2d" and _is_thesis_model(env):
+            v_star = THESIS_WALKER_TARGET_VELOCITY
         v_star = pick(target_velocity, v_star)
         w_v = pick(velocity_weight, 1.0)
         w_bar = pick(barrier_weight, max(10.0, 2.0 * w_v * v_star**2))

@@ -27,6 +27,14 @@ from sb3_gps.trajopt.plan_cache import array_digest
 
 logger = logging.getLogger(__name__)
 
+THESIS_WALKER_SETTINGS: dict[str, Any] = {
+    "mpc_horizon": 80,
+    "mpc_replan_every": 4,
+    "mpc_iterations": 3,
+    "mpc_warm_start_mu": 1e-3,
+}
+""":meth:`TrajectoryPlanner.for_env`'s settings for ``sb3_gps/ThesisWalker2d-v0`` (see there)."""
+
 
 @dataclass
 class PlannedTrajectory:
@@ -75,6 +83,13 @@ class TrajectoryPlanner:
     :param mu_init: initial iLQG regularization for the refinement; ``None`` keeps ``ilqg_settings``'
         (1 by default). A large value keeps the first full-horizon steps close to the MPC run.
     :param ilqg_settings: the iLQG constants of both stages (see above); ``None`` means ``ILQGSettings()``.
+    :param mpc_replan_every: MPC replans every this many steps and acts with the plan's feedback in between
+        (default 1: every step; see :class:`~sb3_gps.trajopt.mpc.MPC`).
+    :param mpc_warm_start_mu: the ``mu`` that each MPC replanning after the first starts from; ``None``
+        keeps ``ilqg_settings``' ``mu_init``.
+    :param mpc_fd_fresh_steps: linearize only the first this many steps of each MPC window afresh (``None``,
+        the default: all; see :class:`~sb3_gps.trajopt.mpc.MPC`).
+    :param refine_tolerance: the refinement's ``tol_rel_cost``; ``None`` keeps ``ilqg_settings``'.
     """
 
     def __init__(
@@ -90,6 +105,10 @@ class TrajectoryPlanner:
         temperature: float = 1.0,
         mu_init: float | None = None,
         ilqg_settings: ILQGSettings | None = None,
+        mpc_replan_every: int = 1,
+        mpc_warm_start_mu: float | None = None,
+        mpc_fd_fresh_steps: int | None = None,
+        refine_tolerance: float | None = None,
     ) -> None:
         self.dynamics = dynamics
         self.cost = cost
@@ -101,8 +120,12 @@ class TrajectoryPlanner:
             iterations_per_step=mpc_iterations,
             initial_iterations=mpc_initial_iterations,
             ilqg_settings=replace(settings, tol_rel_cost=mpc_tolerance),
+            replan_every=mpc_replan_every,
+            warm_start_mu=mpc_warm_start_mu,
+            fd_fresh_steps=mpc_fd_fresh_steps,
         )
-        self._refiner = ILQG(dynamics, cost, settings, temperature=temperature, mu_init=mu_init)
+        refine_settings = settings if refine_tolerance is None else replace(settings, tol_rel_cost=refine_tolerance)
+        self._refiner = ILQG(dynamics, cost, refine_settings, temperature=temperature, mu_init=mu_init)
         self.refine_iterations = int(refine_iterations)
         self.initial_guess: Array | None = None
 
@@ -124,10 +147,21 @@ class TrajectoryPlanner:
     ) -> TrajectoryPlanner:
         """A planner with the settings measured to work on a stock env (see ``benchmarks/plan_locomotion.py``).
 
-        * Hopper-v5, Walker2d-v5: the defaults.
+        * Hopper-v5, Walker2d-v5: the defaults (every-step replanning).
         * Swimmer-v5: has no contacts, so full-horizon iLQG is well behaved and does most of the work: 100
           refinement iterations, and the first MPC window starts from a travelling wave (at rest, the
           gradient of forward velocity w.r.t. symmetric joint torques vanishes, so zeros are a poor start).
+        * ``sb3_gps/ThesisWalker2d-v0`` (:data:`THESIS_WALKER_SETTINGS`): MPC replans its 80-step window
+          (0.8 s) every 4 steps with at most 3 iLQG iterations, each replanning from ``mu = 1e-3``, and acts
+          with the plan's feedback in between. Every-step replanning with up to 8 iterations took about 330
+          full-horizon linearizations' worth of time for a T = 500 plan; these settings take 70-90 and the
+          nominal walks at 2.19 m/s (cost ``v* = 2.3``), healthy for all 500 steps (reset seed 0,
+          ``benchmarks/bench_planning.py``).
+        * ``sb3_gps/ThesisHopper-v0``: the defaults, which plan a T = 500 condition healthy for all 500 steps at
+          1.49 m/s but take about 640 full-horizon linearizations' worth of time. No faster setting we
+          measured keeps it healthy: replanning every 2 or 4 steps (windows of 30-80 steps, 3-8 iterations,
+          with or without Jacobian reuse, several cost variants) let the hopper crouch below the health
+          check's 0.7 m at a landing within 27-299 steps (``benchmarks/results/planning/README.md``).
 
         :param env_id: the env id, e.g. ``"Hopper-v5"``.
         :param dynamics: the env's dynamics.
@@ -136,16 +170,30 @@ class TrajectoryPlanner:
         :param ilqg_settings: the iLQG constants of both stages (see :class:`TrajectoryPlanner`).
         """
         cost = LocomotionCost.for_env(env_id) if cost is None else cost
+        settings = cls.env_settings(env_id)
+        planner = cls(dynamics, cost, temperature=temperature, ilqg_settings=ilqg_settings, **settings)
         if "Swimmer" in env_id:  # the stock id and sb3_gps/ThesisSwimmer-v0
-            planner = cls(dynamics, cost, refine_iterations=100, temperature=temperature, ilqg_settings=ilqg_settings)
             H = planner.mpc.horizon
             t = np.arange(H)[:, None] * float(getattr(dynamics, "dt", 0.04))
             phase = np.arange(dynamics.nu)[None] * (np.pi / 2)
             # A 0.6 Hz wave, the second joint lagging by 90 degrees. Held open loop, waves like it swim at
             # about 0.15 m/s (our sweep over frequency and phase); it is only a start for the optimizer.
             planner.initial_guess = np.sin(2 * np.pi * 0.6 * t - phase)
-            return planner
-        return cls(dynamics, cost, temperature=temperature, ilqg_settings=ilqg_settings)
+        return planner
+
+    @staticmethod
+    def env_settings(env_id: str) -> dict[str, Any]:
+        """The constructor arguments that :meth:`for_env` sets for ``env_id`` (besides the initial guess),
+        beyond the defaults; see :meth:`for_env` for why.
+
+        :param env_id: the env id.
+        :return: keyword arguments of :class:`TrajectoryPlanner`.
+        """
+        if "Swimmer" in env_id:
+            return {"refine_iterations": 100}
+        if "ThesisWalker2d" in env_id:
+            return dict(THESIS_WALKER_SETTINGS)
+        return {}
 
     def fingerprint(self) -> dict[str, Any]:
         """The settings that determine :meth:`plan`'s result, as JSON-able values (for
@@ -157,6 +205,9 @@ class TrajectoryPlanner:
                 "horizon": mpc.horizon,
                 "iterations_per_step": mpc.iterations_per_step,
                 "initial_iterations": mpc.initial_iterations,
+                "replan_every": mpc.replan_every,
+                "warm_start_mu": mpc.warm_start_mu,
+                "fd_fresh_steps": mpc.fd_fresh_steps,
                 "cost_for_window": None if mpc.cost_for_window is None else repr(mpc.cost_for_window),
                 "ilqg": repr(mpc.ilqg_settings),
             },

@@ -40,6 +40,7 @@ from sb3_gps.costs.base import Cost, CostDerivatives
 from sb3_gps.dynamics.base import Array, Dynamics
 from sb3_gps.trajopt.backward_pass import symmetrize
 from sb3_gps.trajopt.ilqg import ILQG, ILQGResult, ILQGSettings
+from sb3_gps.trajopt.mpc import WindowJacobianCache, plan_feedback, shifted_plan
 from sb3_gps.trajopt.policy_kl import PolicyKLPenalty, PolicyMean, PolicyMeanJacobian, StateAdd
 
 __all__ = [
@@ -267,104 +268,6 @@ class _Plan:
     U: Array
     K: Array
     Quu: Array
-
-
-class WindowJacobianCache:
-    """A :class:`~sb3_gps.dynamics.base.Dynamics` that linearizes only a window's head afresh (see
-    :attr:`TeacherSettings.fd_fresh_steps`) and delegates everything else to the wrapped dynamics.
-
-    :param dynamics: the wrapped dynamics.
-    :param fresh_steps: steps at the start of every window that are always linearized.
-    """
-
-    def __init__(self, dynamics: Dynamics, fresh_steps: int) -> None:
-        self.inner = dynamics
-        self.fresh_steps = int(fresh_steps)
-        #: Global step at which the window being planned starts; the teacher sets it before each solve.
-        self.window_start = 0
-        self._A: dict[int, Array] = {}
-        self._B: dict[int, Array] = {}
-        #: Steps linearized by the wrapped dynamics, and steps served from the cache, so far.
-        self.fresh_rows = 0
-        self.reused_rows = 0
-
-    def clear(self) -> None:
-        """Forget every cached Jacobian (a new rollout)."""
-        self._A.clear()
-        self._B.clear()
-
-    @property
-    def nx(self) -> int:
-        """The wrapped dynamics' ``nx``."""
-        return self.inner.nx
-
-    @property
-    def ndx(self) -> int:
-        """The wrapped dynamics' ``ndx``."""
-        return self.inner.ndx
-
-    @property
-    def nu(self) -> int:
-        """The wrapped dynamics' ``nu``."""
-        return self.inner.nu
-
-    @property
-    def control_bounds(self) -> tuple[Array, Array] | None:
-        """The wrapped dynamics' control bounds."""
-        return self.inner.control_bounds
-
-    def step(self, x: Array, u: Array) -> Array:
-        """The wrapped dynamics' ``step``."""
-        return self.inner.step(x, u)
-
-    def rollout(self, x0: Array, U: Array) -> Array:
-        """The wrapped dynamics' ``rollout``."""
-        return self.inner.rollout(x0, U)
-
-    def rollout_feedback(self, x0: Array, policy: Any, noise: Array | None = None) -> tuple[Array, Array]:
-        """The wrapped dynamics' ``rollout_feedback``."""
-        return self.inner.rollout_feedback(x0, policy, noise)
-
-    def state_diff(self, x_ref: Array, x: Array) -> Array:
-        """The wrapped dynamics' ``state_diff``."""
-        return self.inner.state_diff(x_ref, x)
-
-    def state_add(self, x: Array, dx: Array) -> Array:
-        """The wrapped dynamics' ``state_add``."""
-        return self.inner.state_add(x, dx)
-
-    def linearize(self, X: Array, U: Array, eps: float = 1e-6, centered: bool = False) -> tuple[Array, Array]:
-        """Jacobians along the window ``X[T(+1)], U[T]`` that starts at :attr:`window_start`: the head and
-        never-linearized steps from the wrapped dynamics, the rest from the cache.
-
-        :param X: states ``[T + 1, nx]`` or ``[T, nx]``.
-        :param U: controls ``[T, nu]``.
-        :param eps: finite-difference step, passed on.
-        :param centered: central differences, passed on.
-        :return: ``A[T, ndx, ndx]``, ``B[T, ndx, nu]``.
-        """
-        U = np.asarray(U, dtype=np.float64)
-        X = np.asarray(X, dtype=np.float64)
-        T = U.shape[0]
-        s = self.window_start
-        for old in [g for g in self._A if g < s]:
-            del self._A[old], self._B[old]
-        fresh = [j for j in range(T) if j < self.fresh_steps or (s + j) not in self._A]
-        A = np.empty((T, self.ndx, self.ndx))
-        B = np.empty((T, self.ndx, self.nu))
-        if fresh:
-            idx = np.asarray(fresh)
-            A_f, B_f = self.inner.linearize(X[idx], U[idx], eps=eps, centered=centered)
-            A[idx], B[idx] = A_f, B_f
-            for j in fresh:
-                self._A[s + j], self._B[s + j] = A[j].copy(), B[j].copy()
-        recomputed = set(fresh)
-        for j in range(T):
-            if j not in recomputed:
-                A[j], B[j] = self._A[s + j], self._B[s + j]
-        self.fresh_rows += len(fresh)
-        self.reused_rows += T - len(fresh)
-        return A, B
 
 
 class ReplanningTeacher:
@@ -601,8 +504,7 @@ class ReplanningTeacher:
     def _replan(self, t: int, x: Array, penalty: GuidingPenalty | None) -> bool:
         """Replan the window starting at step ``t`` from ``x``; ``False`` if the safeguard rejected it."""
         old = self._require_plan()
-        shift = min(t - old.start, self.settings.horizon)
-        guess = np.concatenate([old.U[shift:], np.repeat(old.U[-1:], shift, axis=0)], axis=0)
+        guess = shifted_plan(old.U, t - old.start)
         res = self._solve(t, x, guess, self.settings.iterations_per_replan, penalty, self.settings.warm_start_mu)
         self._record(res)
         self._timings.replans += 1
@@ -661,18 +563,7 @@ class ReplanningTeacher:
         """The plan's feedback law and soft covariance at ``x``, ``j = t - start`` steps in (the last step
         of the window if a run of fallbacks has outlived it)."""
         j = min(t - plan.start, self.settings.horizon - 1)
-        if np.all(np.isfinite(plan.X[j])):
-            dx = np.asarray(self.dynamics.state_diff(plan.X[j], x), dtype=np.float64)
-            u = plan.U[j] + plan.K[j] @ dx
-        else:
-            u = plan.U[j].copy()
-        bounds = self.dynamics.control_bounds
-        if bounds is not None:
-            u = np.clip(u, bounds[0], bounds[1])
-        if not np.all(np.isfinite(u)):
-            # Only reachable through an extreme state far from the plan: act on the nominal instead.
-            logger.warning("ReplanningTeacher: feedback at step %d is not finite; using the nominal control", t)
-            u = plan.U[j].copy()
+        u = plan_feedback(self.dynamics, plan.X[j], plan.U[j], plan.K[j], x)
         temp = self.settings.temperature
         precision = plan.Quu[j] / temp
         covariance = symmetrize(temp * np.linalg.inv(plan.Quu[j]))
