@@ -122,7 +122,8 @@ class DistributionMatchingGPS(GuidedPolicySearch):
         marginal inside which the policy's own states are trained on (default 0.999): the rollout is cut at its
         first step outside. ``None`` trains at every finite step of the rollout, with q_i's feedback law as
         the target however far the state is from q_i's mean: on the thesis swimmer a 5-unit policy leaves the
-        marginal at step 1 and is otherwise never trained where it goes (README, fig5.5).
+        marginal at step 1 and is otherwise never trained where it goes
+        (``benchmarks/results/bench/fig5.5/README.md``).
     :param kwargs: the shared settings of :class:`~sb3_gps.algos.base.GuidedPolicySearch` (``temperature``,
         ``initial_action_std``, ...).
     :raises ValueError: on out-of-range settings.
@@ -235,7 +236,8 @@ class DistributionMatchingGPS(GuidedPolicySearch):
         it about as much as by q_i's own action noise (on the thesis swimmer, motor noise of std 0.05 per actuator
         against a median q_i action std of 0.12 at the start, about 0.05 after VariationalGPS' E-step with the
         bench's policy std); marginals without it are narrower than the states the policy meets. Measured on
-        the thesis swimmer (README, fig5.5): in a probe with the bench's other VGPS settings, VariationalGPS'
+        the thesis swimmer (``benchmarks/results/bench/fig5.5/README.md``): in a probe with the bench's other
+        VGPS settings, VariationalGPS'
         policy tracked q_i with it and not without; ConstrainedGPS with 50 hidden units did worse with it
         (held-out 747 and 396 against 282 and 289), its policy then fitting q_i's linear feedback over wider
         states. Noise on an action that the simulator clamps at ``ctrlrange`` is partly clipped, so this

@@ -29,7 +29,7 @@ EM fixed point contracts: the E-step's ``Q_uu + Sigma_pi^{-1}`` shrinks ``Sigma_
 ``Sigma_pi``, which is why the thesis keeps it fixed. The fixed value sets how hard the E-step pulls ``q_i``
 toward the policy: on the thesis swimmer the default is 0.23 against a median ``q_i`` action std of 0.12, and
 the policy never tracked ``q_i`` in 40 iterations; the benchmark sets ``policy_action_std=0.05``
-(``sb3_gps.bench.registry.VGPS_POLICY_ACTION_STD``; measured in the README's fig5.5 section).
+(``sb3_gps.bench.registry.VGPS_POLICY_ACTION_STD``; measured in ``benchmarks/results/bench/fig5.5/README.md``).
 
 Shared with constrained GPS (:mod:`sb3_gps.algos.matching`): conditions, initial distributions (MPC + soft
 iLQG or demonstrations), training states from the Laplace marginals, the optional fit at the policy's own

@@ -145,7 +145,8 @@ def _build_cgps(run: RunSpec, tensorboard_log: str | None) -> BaseAlgorithm:
 #: VariationalGPS' fixed policy action std in the benchmark, as a fraction of half the control range. The class'
 #: default, the bound's maximizer at the initial distributions (their mean action variance), is 0.23 on the thesis
 #: swimmer against a median q_i action std of 0.12: the E-step's ``-log pi`` term is then too weak against the
-#: cost to pull q_i toward what the policy reproduces, and the policy never tracked q_i (README, fig5.5).
+#: cost to pull q_i toward what the policy reproduces, and the policy never tracked q_i
+#: (``benchmarks/results/bench/fig5.5/README.md``).
 VGPS_POLICY_ACTION_STD = 0.05
 #: The thesis anneals ``alpha`` from 1 to 0.1 "by the 50th iteration" (§5.3.4).
 VGPS_ANNEAL_ITERATIONS = 50

@@ -307,7 +307,7 @@ class HeadingSquared(_StateFeature):
     Without it a linear cost can price how sharply a lane change is taken only through the lane deviation and
     ``steer^2``. (On the driving experiment's demos the learned weights of this feature came out small or
     negative, not the hidden costs' ``+4 theta^2``: heading, lateral velocity and lane deviation are nearly
-    collinear along a lane change; README, highway driving.)
+    collinear along a lane change; benchmarks/results/ioc/driving/README.md.)
     """
 
     @property
@@ -352,7 +352,7 @@ zones (20 m standard deviation) six car lengths behind and in front.
 The broad zones are what lets a cost prefer staying behind a car to passing it, a choice between paths far
 apart that the narrow zones cannot express: without them the linear IOC of the tailgater's 16 training demos,
 planned from those demos' own starts, spends 14.8 s in front of cars against the demos' 8.4 s; with them 7.6 s
-(README, driving)."""
+(benchmarks/results/ioc/driving/README.md)."""
 
 
 class CarGaussians(_StateFeature):
