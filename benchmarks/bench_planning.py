@@ -56,7 +56,7 @@ def ground_contact(env: Any, x0: np.ndarray, U: np.ndarray) -> tuple[float, floa
 
 def bench_planning(env_id: str, T: int, start: str, seed: int, lin_reps: int, threads: int | None,
                    overrides: dict[str, Any], cost_overrides: dict[str, float],
-                   contacts: Any = None) -> dict[str, Any]:
+                   contacts: Any = None, ground: dict[str, float] | None = None) -> dict[str, Any]:
     import gymnasium as gym
 
     import sb3_gps  # noqa: F401  (registers the thesis models)
@@ -69,7 +69,12 @@ def bench_planning(env_id: str, T: int, start: str, seed: int, lin_reps: int, th
     if contacts is not None:
         contacts.apply(made.unwrapped.model)  # type: ignore[attr-defined]
     dyn = MujocoDynamics.from_env(made, n_threads=threads)
-    cost = LocomotionCost.for_env(env_id, **cost_overrides)
+    locomotion = LocomotionCost.for_env(env_id, **cost_overrides)
+    cost: Any = locomotion
+    if ground:
+        from sb3_gps.costs.ground import GroundPenetrationCost
+
+        cost = cost + GroundPenetrationCost(made.unwrapped.model, **ground)  # type: ignore[attr-defined]
     if overrides:
         kwargs = dict(TrajectoryPlanner.env_settings(env_id))
         kwargs.update(overrides)
@@ -126,12 +131,12 @@ def bench_planning(env_id: str, T: int, start: str, seed: int, lin_reps: int, th
         "contact_fraction": touching,
         "mpc_healthy_steps": mpc_replay.steps_healthy,
         "mpc_mean_velocity": mpc_replay.mean_velocity,
-        "cost_target_velocity": float(cost.target_velocity),
+        "cost_target_velocity": float(locomotion.target_velocity),
         "thesis_target_velocity": THESIS_VSTAR.get(env_id, float("nan")),
         "cost": plan.cost,
     }
     dyn.close()
-    row["_arrays"] = {"x0": x0, "X": plan.X, "U": plan.U}
+    row["_arrays"] = {"x0": x0, "X": plan.X, "U": plan.U, **plan.controller.to_arrays()}
     return row
 
 
@@ -157,9 +162,15 @@ def main() -> None:
     )
     parser.add_argument("--contacts", type=float, nargs=7, default=None, metavar="X",
                         help="solref (2) and solimp (5) set on every geom, instead of the model's")
+    parser.add_argument("--ground", type=float, nargs=3, default=None, metavar=("WEIGHT", "ALLOWANCE", "BOUND"),
+                        help="add a GroundPenetrationCost with these parameters")
     parser.add_argument("--out", type=Path, default=Path("benchmarks/results/planning"))
     parser.add_argument("--name", default="bench_planning")
-    parser.add_argument("--save", action="store_true", help="also save each plan's x0, X, U as .npz under --out")
+    parser.add_argument(
+        "--save", action="store_true",
+        help="also save each plan's x0, X, U and soft controller as .npz under --out (guiding_robustness.py "
+        "--load-plan reads it)",
+    )
     parser.add_argument("-v", "--verbose", action="store_true")
     args = parser.parse_args()
     os.environ.setdefault("OPENBLAS_NUM_THREADS", "1")
@@ -182,7 +193,8 @@ def main() -> None:
     rows = []
     for env_id in args.envs:
         row = bench_planning(
-            env_id, args.T, args.start, args.seed, args.lin_reps, args.threads, overrides, cost_overrides, contacts
+            env_id, args.T, args.start, args.seed, args.lin_reps, args.threads, overrides, cost_overrides, contacts,
+            None if args.ground is None else dict(zip(("weight", "allowance", "bound"), args.ground, strict=True)),
         )
         arrays = row.pop("_arrays")
         if args.save:
@@ -197,7 +209,7 @@ def main() -> None:
             flush=True,
         )
     args.out.mkdir(parents=True, exist_ok=True)
-    report = {"overrides": overrides, "cost_overrides": cost_overrides, "rows": rows}
+    report = {"overrides": overrides, "cost_overrides": cost_overrides, "ground": args.ground, "rows": rows}
     (args.out / f"{args.name}.json").write_text(json.dumps(report, indent=2))
 
 

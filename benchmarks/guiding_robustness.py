@@ -16,6 +16,14 @@ for controls that the Newton step would push past a bound) and the *free-set* ga
 the nominal in which only controls that sit at a bound with the gradient pointing outward are clamped
 (:func:`~sb3_gps.trajopt.backward_pass.backward_pass` with ``feedforward=False``).
 
+On the thesis models (``sb3_gps/ThesisHopper-v0``, ``sb3_gps/ThesisWalker2d-v0``) the samples also carry
+the env's motor noise (``MujocoDynamics.draw_motor_noise``, as the GPS classes' sample rollouts; off with
+``--no-motor-noise``), and every sample's total cost is reported beside its health: the mean and the
+``+-2 sigma`` band over the samples, and the nominal's own cost (the "initial example"). ``--ground`` adds
+:class:`~sb3_gps.costs.ground.GroundPenetrationCost` to the cost and ``--cost`` overrides
+``LocomotionCost.for_env``'s arguments, as in ``bench_planning.py``, whose ``--save`` file ``--load-plan``
+reads (its soft controller, at the planner's temperature, is scaled here as the GPS classes scale it).
+
 Run: ``OPENBLAS_NUM_THREADS=1 .venv/bin/python benchmarks/guiding_robustness.py --env Hopper-v5``
 (``--load``/``--save`` a planned q as ``.npz`` to skip the few minutes of planning).
 """
@@ -27,6 +35,7 @@ import json
 import logging
 import time
 from pathlib import Path
+from typing import Any
 
 import gymnasium as gym
 import numpy as np
@@ -47,6 +56,8 @@ def main() -> None:
     p.add_argument("--seed", type=int, default=0, help="reset seed of the planned condition")
     p.add_argument("--action-std", type=float, default=0.1)
     p.add_argument("--samples", type=int, default=20)
+    p.add_argument("--scales", type=float, nargs="+", default=[1.0, 0.3, 0.1],
+                   help="scales of q's noise std to sample at (0: the motor noise alone)")
     p.add_argument("--starts", type=int, default=20, help="held-out reset states (seeds 1000, 1001, ...)")
     p.add_argument("--target-velocity", type=float, default=None, help="override the cost's v*")
     p.add_argument("--control-weight", type=float, default=None, help="override the cost's w_u")
@@ -59,13 +70,22 @@ def main() -> None:
         help="plan and simulate with every geom's solref time constant and solimp width set to these (the "
         "thesis used smoothed contacts); the health check and cost stay the env's",
     )
+    p.add_argument("--cost", nargs="*", default=[], metavar="NAME=VALUE", help="LocomotionCost.for_env overrides")
+    p.add_argument("--ground", type=float, nargs=3, default=None, metavar=("WEIGHT", "ALLOWANCE", "BOUND"),
+                   help="add a GroundPenetrationCost with these parameters")
+    p.add_argument("--no-motor-noise", action="store_true", help="samples without the env's motor noise")
+    p.add_argument("--average-control", type=float, nargs="+", default=None,
+                   help="the thesis models' average |u| (scalar or per actuator) that scales the motor noise")
+    p.add_argument("--load-plan", type=Path, default=None, help="a bench_planning.py --save file (unscaled q)")
+    p.add_argument("--gain-scale", type=float, default=1.0, help="multiply both feedback laws' gains by this")
     p.add_argument("--load", type=Path, default=None)
     p.add_argument("--save", type=Path, default=None)
     p.add_argument("--out", type=Path, default=None, help="write the results as JSON here")
     args = p.parse_args()
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s")
 
-    env = gym.make(args.env)
+    env_kwargs = {} if args.average_control is None else {"average_control": args.average_control}
+    env = gym.make(args.env, **env_kwargs)
     if args.soften_contacts is not None:
         timeconst, width = args.soften_contacts
         model = env.unwrapped.model  # type: ignore[attr-defined]
@@ -75,7 +95,17 @@ def main() -> None:
         model.geom_solimp[:, 1] = 0.95
         model.geom_solimp[:, 2] = width
     dyn = MujocoDynamics.from_env(env)
-    cost = LocomotionCost.for_env(args.env, target_velocity=args.target_velocity, control_weight=args.control_weight)
+    overrides = {k: float(v) for k, v in (item.split("=", 1) for item in args.cost)}
+    if args.target_velocity is not None:
+        overrides["target_velocity"] = args.target_velocity
+    if args.control_weight is not None:
+        overrides["control_weight"] = args.control_weight
+    cost: Any = LocomotionCost.for_env(args.env, **overrides)
+    if args.ground is not None:
+        from sb3_gps.costs.ground import GroundPenetrationCost
+
+        weight, allowance, bound = args.ground
+        cost = cost + GroundPenetrationCost(env.unwrapped.model, weight=weight, allowance=allowance, bound=bound)  # type: ignore[attr-defined]
     health = gym_health_ranges(args.env)
     T = args.T
     x0 = dyn.initial_state(seed=args.seed)
@@ -85,12 +115,21 @@ def main() -> None:
     if args.load is not None:
         q = LinearGaussianController.from_arrays(dict(np.load(args.load)), dyn.state_diff)
     else:
-        plan = TrajectoryPlanner.for_env(args.env, dyn, cost).plan(x0, T)
-        if plan.controller is None:
-            raise RuntimeError("soft iLQG returned no controller")
+        if args.load_plan is not None:
+            saved = dict(np.load(args.load_plan))
+            if not np.allclose(saved["x0"], x0):
+                raise ValueError(f"{args.load_plan} was planned from another start than reset seed {args.seed}")
+            if "K" in saved:
+                c = LinearGaussianController.from_arrays(saved, dyn.state_diff)
+            else:  # a nominal only: the soft controller at it (one linearization and backward pass)
+                solved = ILQG(dyn, cost).solve(x0, saved["U"], max_iter=0)
+                if solved.controller is None:
+                    raise RuntimeError(f"no soft controller at the nominal of {args.load_plan}")
+                c = solved.controller
+        else:
+            c = TrajectoryPlanner.for_env(args.env, dyn, cost).plan(x0, T).controller
         # The GPS algorithms' automatic temperature: scale the covariance (the temperature) so that the median
         # action std is action_std of half the control range.
-        c = plan.controller
         q = c.scaled(
             temperature_factor_for_action_std(c, args.action_std, half_control_range(dyn.control_bounds, dyn.nu))
         )
@@ -111,6 +150,13 @@ def main() -> None:
 
     rng = np.random.default_rng(0)
     noise = rng.standard_normal((args.samples, T, dyn.nu))
+    motor = None if args.no_motor_noise else dyn.draw_motor_noise(np.random.default_rng(1), args.samples, T)
+
+    def cost_stats(X: np.ndarray, U: np.ndarray) -> dict[str, float]:
+        totals = np.sum(cost.value(X, U), axis=-1)
+        mean, std = float(np.mean(totals)), float(np.std(totals))
+        return {"cost_mean": mean, "cost_minus_2sd": mean - 2 * std, "cost_plus_2sd": mean + 2 * std}
+
     starts = np.stack([dyn.initial_state(seed=1000 + i) for i in range(args.starts)])
     nominal = healthy_steps(q.X_ref)
     result: dict[str, object] = {
@@ -119,18 +165,24 @@ def main() -> None:
         "T": T,
         "plan_seconds": plan_s,
         "nominal_healthy_steps": int(nominal),
+        "nominal_cost": float(np.sum(cost.value(q.X_ref, q.U_ref))),
+        "motor_noise_std": None if motor is None else dyn.motor_noise_std.tolist(),  # type: ignore[union-attr]
+        "cost": repr(cost),
         "nominal_velocity": float((q.X_ref[-1, 0] - q.X_ref[0, 0]) / (T * dyn.dt)),
         "saturated_fraction": float(np.mean(np.abs(q.U_ref - 0.5 * (hi + lo)) >= half_range - 1e-9)),
         "zero_feedback_rows_box_qp": np.all(q.K == 0.0, axis=2).mean(axis=0).tolist(),
         "max_gain_box_qp": float(np.linalg.norm(q.K, axis=(1, 2)).max()),
         "max_gain_free_set": float(np.linalg.norm(K_free, axis=(1, 2)).max()),
+        "gain_scale": args.gain_scale,
     }
-    for name, K in (("box_qp", q.K), ("free_set", K_free)):
-        for s in (1.0, 0.3, 0.1):
+    for name, K in (("box_qp", args.gain_scale * q.K), ("free_set", args.gain_scale * K_free)):
+        for s in args.scales:
             c = LinearGaussianController(q.X_ref, q.U_ref, K, q.k, q.chol * s, dyn.state_diff, dyn.control_bounds)
-            X, _ = dyn.rollout_feedback(np.broadcast_to(x0, (args.samples, dyn.nx)).copy(), c, noise)
+            X, U = dyn.rollout_feedback(np.broadcast_to(x0, (args.samples, dyn.nx)).copy(), c, noise, motor)
             h = healthy_steps(X)
-            result[f"{name}_noise_{s}"] = {"healthy_all": float(np.mean(h >= T)), "median_steps": float(np.median(h))}
+            result[f"{name}_noise_{s}"] = {
+                "healthy_all": float(np.mean(h >= T)), "median_steps": float(np.median(h)), **cost_stats(X, U)
+            }
         c = LinearGaussianController(q.X_ref, q.U_ref, K, q.k, None, dyn.state_diff, dyn.control_bounds)
         X, _ = dyn.rollout_feedback(starts.copy(), c)
         h = healthy_steps(X)
@@ -144,8 +196,13 @@ def main() -> None:
         args.out.write_text(json.dumps(result, indent=2))
     for key, value in result.items():
         if isinstance(value, dict):
+            band = (
+                f", cost {value['cost_mean']:.1f} [{value['cost_minus_2sd']:.1f}, {value['cost_plus_2sd']:.1f}]"
+                if "cost_mean" in value else ""
+            )
             print(
                 f"{key:28s} healthy for all {T} steps: {value['healthy_all']:.2f}, median {value['median_steps']:.0f}"
+                + band
             )
         else:
             print(f"{key:28s} {value}")

@@ -1,6 +1,8 @@
-"""Trajectory costs: the :class:`Cost` protocol, sums/scaling, quadratic, locomotion and stock-reward costs."""
+"""Trajectory costs: the :class:`Cost` protocol, sums/scaling, quadratic, locomotion, ground-penetration and
+stock-reward costs."""
 
 from sb3_gps.costs.base import BaseCost, Cost, CostDerivatives, ScaledCost, SumCost, check_trajectory
+from sb3_gps.costs.ground import GroundPenetrationCost
 from sb3_gps.costs.locomotion import (
     BarrierTerm,
     HealthRanges,
@@ -25,6 +27,7 @@ __all__ = [
     "COST_CHOICES",
     "Cost",
     "CostDerivatives",
+    "GroundPenetrationCost",
     "HealthRanges",
     "LOCOMOTION_ENVS",
     "LocomotionCost",

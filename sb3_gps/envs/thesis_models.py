@@ -18,6 +18,11 @@ penetration recovery) and widen the impedance's transition zone, which is what s
 soft-contact model. The physics step stays at the stock 0.002 s (0.01 s for Swimmer) and ``frame_skip``
 makes the thesis' control step, so the integration is as stable as the stock envs'.
 
+These contacts let a trajectory optimizer stamp its feet deep into the floor: the walker's nominal gait
+planned by :meth:`~sb3_gps.trajopt.planner.TrajectoryPlanner.for_env` with the default cost sinks 20.9 cm, and
+the hopper's 10 cm. Adding :class:`~sb3_gps.costs.ground.GroundPenetrationCost` to the cost keeps a gait
+within 3 cm on the same contacts (``benchmarks/results/planning/README.md``).
+
 Motor noise: every ``env.step`` adds Gaussian noise of standard deviation ``motor_noise * average_control``
 (per actuator, control units; the torque is ``gear * control``) to the commanded action, drawn from the
 env's generator (seeded by ``reset(seed=...)``). The thesis does not give the average torque of its gaits;
