@@ -15,7 +15,11 @@ policy from the same held-out reset seeds in a fresh stock env, reporting
 Beside the held-out seeds, :func:`evaluate_training_start` reports the thesis' own measure (§5.5.1: "the
 average cost of 10 samples", the policy's noise removed) when ``EvalSettings.training_start_samples`` is set:
 episodes from the training start (the state of reset seed ``training_start_seed``, the GPS classes' first
-condition) that differ only by the env's noise, a thesis model's motor noise.
+condition) that differ only by the env's noise, a thesis model's motor noise. For the thesis' figures and bars
+(:mod:`sb3_gps.bench.report`), :func:`evaluate_start_episodes` keeps those episodes' health, costs and torques
+(:class:`StartSamples`), :func:`sample_guiding_distribution` runs a guiding distribution's samples in the env
+from the same start, and :class:`InitialExample` is the cost and torques of its nominal trajectory. All are
+stepped by :func:`sb3_gps.evaluation.rollout_in_env`.
 
 The policy is any ``predict(obs) -> action`` callable: :func:`model_predictor` builds it for an SB3 model
 (observation normalization of a ``VecNormalize`` applied) or a GPS model.
@@ -28,7 +32,7 @@ model-free baselines, which simulate nothing else).
 from __future__ import annotations
 
 import logging
-from collections.abc import Callable
+from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
 from typing import Any
 
@@ -39,7 +43,14 @@ from stable_baselines3.common.base_class import BaseAlgorithm
 from sb3_gps.bench.config import EvalSettings
 from sb3_gps.costs.locomotion import LocomotionCost
 from sb3_gps.dynamics.base import Array
-from sb3_gps.evaluation import deterministic_predictor
+from sb3_gps.evaluation import (
+    StartStateEpisode,
+    deterministic_predictor,
+    evaluate_from_state,
+    rollout_in_env,
+    summarize_rollout,
+)
+from sb3_gps.trajopt.controller import LinearGaussianController
 
 logger = logging.getLogger(__name__)
 
@@ -93,11 +104,6 @@ class EvalSummary:
         return d
 
 
-def _state(u: Any) -> Array:
-    d = u.data
-    return np.concatenate([d.qpos, d.qvel, d.act]).astype(np.float64)
-
-
 def evaluate_episode(
     predict: Predictor,
     env: gym.Env[Any, Any],
@@ -117,39 +123,41 @@ def evaluate_episode(
         generator is still seeded with ``seed``), or ``None``.
     :return: the episode's result.
     """
-    obs, _ = env.reset(seed=seed)
-    u: Any = env.unwrapped
-    if start_state is not None:
-        nq = u.model.nq
-        u.set_state(start_state[:nq], start_state[nq : nq + u.model.nv])
-        obs = u._get_obs()
-    low, high = env.action_space.low, env.action_space.high  # type: ignore[attr-defined]
+    return episode_result(_policy_episode(predict, env, cost, seed, settings, start_state))
+
+
+def _policy_episode(
+    predict: Predictor,
+    env: gym.Env[Any, Any],
+    cost: LocomotionCost,
+    seed: int,
+    settings: EvalSettings,
+    start_state: Array | None = None,
+) -> StartStateEpisode:
+    """The episode of :func:`evaluate_episode` with every step kept."""
+
+    def act(t: int, obs: Array, x: Array) -> Array:
+        return predict(obs)
+
     H = settings.cost_horizon
-    states, actions = [_state(u)], []
-    ret, length, done, fell, vel = 0.0, 0, False, False, []
-    for t in range(max(settings.max_steps, H)):
-        a = np.clip(np.asarray(predict(obs), dtype=np.float64).reshape(low.shape), low, high)
-        obs, r, terminated, _, info = u.step(a)
-        if t < H:
-            actions.append(a)
-            states.append(_state(u))
-        if not done and t < settings.max_steps:
-            ret += float(r)
-            length += 1
-            vel.append(float(info.get("x_velocity", np.nan)))
-            fell = fell or not bool(getattr(u, "is_healthy", True))
-            done = bool(terminated)
-        if done and t >= H - 1:
-            break
-    with np.errstate(all="ignore"):
-        c = float(np.sum(cost.value(np.array(states), np.array(actions))))
+    rollout = rollout_in_env(env, act, seed, H, settings.max_steps, start_state)
+    return summarize_rollout(rollout, seed, H, cost)
+
+
+def episode_result(episode: StartStateEpisode) -> EpisodeResult:
+    """The benchmark's record of an episode of :func:`sb3_gps.evaluation.rollout_in_env`.
+
+    :param episode: the episode (its ``cost`` computed).
+    :return: its result; ``fell`` is whether the health check failed within the gym episode's steps.
+    """
+    r = episode.rollout
     return EpisodeResult(
-        seed=int(seed),
-        ret=ret,
-        cost=c if np.isfinite(c) else float("inf"),
-        fell=fell,
-        velocity=float(np.mean(vel)) if vel else float("nan"),
-        length=length,
+        seed=episode.noise_seed,
+        ret=episode.total_reward,
+        cost=float("inf") if episode.cost is None else episode.cost,
+        fell=r.steps_healthy < episode.length,
+        velocity=episode.mean_velocity,
+        length=episode.length,
     )
 
 
@@ -190,30 +198,242 @@ def summarize(episodes: tuple[EpisodeResult, ...]) -> EvalSummary:
     )
 
 
-def evaluate_training_start(predict: Predictor, env_id: str, settings: EvalSettings) -> EvalSummary:
+def training_start_state(env_id: str, settings: EvalSettings) -> Array:
+    """``[qpos, qvel]`` of the env's reset with seed ``settings.training_start_seed`` (the GPS classes' first
+    condition, :attr:`~sb3_gps.algos.base.GuidedPolicySearch.conditions`, with their default seeds).
+
+    :param env_id: the env id.
+    :param settings: ``training_start_seed``.
+    :return: the state ``[nq + nv]``.
+    """
+    env = gym.make(env_id)
+    try:
+        env.reset(seed=settings.training_start_seed)
+        d: Any = env.unwrapped.data  # type: ignore[attr-defined]
+        return np.concatenate([d.qpos, d.qvel]).astype(np.float64)
+    finally:
+        env.close()
+
+
+@dataclass(frozen=True)
+class StartSamples:
+    """Samples from the training start under the env's motor noise: a policy's deterministic episodes or a
+    guiding distribution's samples, each judged over ``horizon`` steps (termination ignored).
+
+    :param horizon: steps per sample.
+    :param seeds: each sample's reset seed (its motor noise).
+    :param costs: each sample's total GPS cost.
+    :param healthy_steps: each sample's steps before the env's health check first failed (``horizon`` if never).
+    :param torque_mean: per step, the mean over the samples of the mean ``|torque|`` over the actuators
+        (commanded torques, :attr:`sb3_gps.evaluation.EnvRollout.torques`) ``[horizon]``.
+    :param torque_std: per step, the standard deviation over the samples of the same ``[horizon]``.
+    """
+
+    horizon: int
+    seeds: tuple[int, ...]
+    costs: tuple[float, ...]
+    healthy_steps: tuple[int, ...]
+    torque_mean: tuple[float, ...]
+    torque_std: tuple[float, ...]
+
+    @classmethod
+    def of(cls, episodes: Sequence[StartStateEpisode]) -> StartSamples:
+        """The samples of episodes of :func:`sb3_gps.evaluation.summarize_rollout` (their costs computed).
+
+        :param episodes: at least one episode, all of the same horizon.
+        :raises ValueError: for no episodes, mixed horizons or an episode without a cost.
+        """
+        if not episodes:
+            raise ValueError("no episodes")
+        horizon = episodes[0].horizon
+        if any(e.horizon != horizon for e in episodes) or any(e.cost is None for e in episodes):
+            raise ValueError("the episodes need one horizon and a cost each")
+        per_step = np.stack([np.mean(np.abs(e.rollout.torques[:horizon]), axis=-1) for e in episodes])
+        return cls(
+            horizon=int(horizon),
+            seeds=tuple(int(e.noise_seed) for e in episodes),
+            costs=tuple(float(e.cost) for e in episodes),  # type: ignore[arg-type]
+            healthy_steps=tuple(int(e.healthy_steps) for e in episodes),
+            torque_mean=tuple(float(v) for v in per_step.mean(axis=0)),
+            torque_std=tuple(float(v) for v in per_step.std(axis=0)),
+        )
+
+    @property
+    def healthy_episodes(self) -> int:
+        """Samples that passed the health check at all ``horizon`` steps."""
+        return int(sum(h >= self.horizon for h in self.healthy_steps))
+
+    @property
+    def cost_mean(self) -> float:
+        """Mean cost."""
+        return float(np.mean(self.costs))
+
+    @property
+    def cost_std(self) -> float:
+        """Standard deviation of the cost over the samples (0 for one sample)."""
+        return float(np.std(self.costs))
+
+    @property
+    def mean_abs_torque(self) -> float:
+        """Mean ``|torque|`` over the samples, steps and actuators."""
+        return float(np.mean(self.torque_mean))
+
+    def summary(self) -> dict[str, Any]:
+        """The scalars (no per-step arrays): ``episodes``, ``healthy_episodes``, ``cost_mean``, ``cost_std``,
+        ``mean_abs_torque``."""
+        return {
+            "episodes": len(self.costs),
+            "healthy_episodes": self.healthy_episodes,
+            "cost_mean": self.cost_mean,
+            "cost_std": self.cost_std,
+            "mean_abs_torque": self.mean_abs_torque,
+        }
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready: the fields and :meth:`summary`."""
+        return {**asdict(self), **self.summary()}
+
+
+def evaluate_start_episodes(
+    predict: Predictor, env_id: str, settings: EvalSettings, start_state: Array | None = None
+) -> list[StartStateEpisode]:
     """The thesis' measure: ``settings.training_start_samples`` deterministic episodes from the training start.
+
+    The episodes are :func:`sb3_gps.evaluation.evaluate_from_state`'s (one per noise seed
+    ``training_start_noise_seed, training_start_noise_seed + 1, ...``, ``cost_horizon`` steps, the stock return
+    over at most ``max_steps``), so a saved model re-evaluated from a result's recorded start with the same
+    seeds gives the same numbers. :func:`episode_result` and :func:`summarize` make the benchmark's summary of
+    them, :meth:`StartSamples.of` the thesis' figures' record.
 
     :param predict: the policy (deterministic).
     :param env_id: the env id.
     :param settings: ``training_start_samples``, ``training_start_seed``, ``training_start_noise_seed``,
         episode length and cost horizon.
-    :return: the means and the episodes (their ``seed`` is the noise seed).
+    :param start_state: ``[qpos, qvel]`` of the training start, or ``None`` for the state of reset seed
+        ``training_start_seed`` (:func:`training_start_state`).
+    :return: the episodes, in the noise seeds' order.
     :raises ValueError: if ``training_start_samples`` is 0.
     """
     n = settings.training_start_samples
     if n < 1:
         raise ValueError("training_start_samples is 0: no training-start evaluation was asked for")
+    start = training_start_state(env_id, settings) if start_state is None else np.asarray(start_state)
     env = gym.make(env_id)
+    nq = int(env.unwrapped.model.nq)  # type: ignore[attr-defined]
+    env.close()
+    return evaluate_from_state(
+        predict,
+        env_id,
+        start[:nq],
+        start[nq:],
+        list(range(settings.training_start_noise_seed, settings.training_start_noise_seed + n)),
+        horizon=settings.cost_horizon,
+        cost=LocomotionCost.for_env(env_id),
+        max_steps=settings.max_steps,
+    )
+
+
+def evaluate_training_start(
+    predict: Predictor, env_id: str, settings: EvalSettings, start_state: Array | None = None
+) -> EvalSummary:
+    """The benchmark's summary of :func:`evaluate_start_episodes` (the thesis' measure).
+
+    :param predict: the policy (deterministic).
+    :param env_id: the env id.
+    :param settings: as :func:`evaluate_start_episodes`.
+    :param start_state: as :func:`evaluate_start_episodes`.
+    :return: the means and the episodes (their ``seed`` is the noise seed).
+    :raises ValueError: if ``training_start_samples`` is 0.
+    """
+    episodes = evaluate_start_episodes(predict, env_id, settings, start_state)
+    return summarize(tuple(episode_result(e) for e in episodes))
+
+
+GUIDING_NOISE_STREAM = 1
+"""Second entropy word of a guiding sample's action-noise generator, ``default_rng((seed, 1))``: the env seeds its
+own generator (the motor noise) with the bare ``seed``, which would otherwise draw the very same numbers."""
+
+
+def sample_guiding_distribution(
+    controller: LinearGaussianController, env_id: str, start_state: Array, seeds: Sequence[int]
+) -> StartSamples:
+    """Samples of a trajectory distribution (a GPS class' guiding distribution) run in the real env from the
+    training start, with its own action noise and the env's motor noise, over the distribution's horizon.
+
+    Sample ``k`` resets the env with ``seeds[k]`` (its motor noise) and draws the distribution's standard-normal
+    action noise from ``default_rng((seeds[k], GUIDING_NOISE_STREAM))``.
+
+    :param controller: the distribution (its states in the env's ``[qpos, qvel, act]`` convention).
+    :param env_id: the env id.
+    :param start_state: ``[qpos, qvel]`` of the training start.
+    :param seeds: one reset seed per sample.
+    :return: the samples, costed with ``LocomotionCost.for_env(env_id)``.
+    :raises ValueError: for no seeds.
+    """
+    if len(seeds) == 0:
+        raise ValueError("seeds is empty: give one seed per guiding sample")
+    T = controller.horizon
+    cost = LocomotionCost.for_env(env_id)
+    env = gym.make(env_id)
+    episodes = []
     try:
-        env.reset(seed=settings.training_start_seed)
-        d: Any = env.unwrapped.data  # type: ignore[attr-defined]
-        start = np.concatenate([d.qpos, d.qvel]).astype(np.float64)
-        cost = LocomotionCost.for_env(env_id)
-        seeds = range(settings.training_start_noise_seed, settings.training_start_noise_seed + n)
-        episodes = tuple(evaluate_episode(predict, env, cost, s, settings, start_state=start) for s in seeds)
+        for seed in seeds:
+            noise = controller.sample_noise(np.random.default_rng((int(seed), GUIDING_NOISE_STREAM)))
+
+            def act(t: int, obs: Array, x: Array, noise: Array = noise) -> Array:
+                return controller.act(t, x, noise[t])
+
+            rollout = rollout_in_env(env, act, int(seed), T, start_state=np.asarray(start_state))
+            episodes.append(summarize_rollout(rollout, int(seed), T, cost))
     finally:
         env.close()
-    return summarize(episodes)
+    return StartSamples.of(episodes)
+
+
+@dataclass(frozen=True)
+class InitialExample:
+    """The initial example: a trajectory distribution's nominal trajectory ``(X_ref, U_ref)`` (after the GPS
+    classes' recentring, the DDP controller's noise-free mean trajectory).
+
+    :param horizon: its steps.
+    :param cost: its total GPS cost (``LocomotionCost.for_env``), as the policy's samples are costed.
+    :param torque: per step, the mean ``|torque|`` over the actuators (``U_ref`` clipped to the action space
+        times the actuators' gear) ``[horizon]``.
+    """
+
+    horizon: int
+    cost: float
+    torque: tuple[float, ...]
+
+    @classmethod
+    def of(cls, controller: LinearGaussianController, env_id: str) -> InitialExample:
+        """The example of ``controller`` on ``env_id``.
+
+        :param controller: the distribution.
+        :param env_id: the env id (its cost, action space and actuator gear).
+        """
+        env = gym.make(env_id)
+        try:
+            u: Any = env.unwrapped
+            low, high = env.action_space.low, env.action_space.high  # type: ignore[attr-defined]
+            gear = np.asarray(u.model.actuator_gear[:, 0], dtype=np.float64)
+        finally:
+            env.close()
+        T = controller.horizon
+        X, U = controller.X_ref[: T + 1], controller.U_ref
+        with np.errstate(all="ignore"):
+            c = float(np.sum(LocomotionCost.for_env(env_id).value(X, U)))
+        torque = np.mean(np.abs(np.clip(U, low, high) * gear), axis=-1)
+        return cls(horizon=int(T), cost=c if np.isfinite(c) else float("inf"), torque=tuple(float(v) for v in torque))
+
+    @property
+    def mean_abs_torque(self) -> float:
+        """Mean ``|torque|`` over the steps and actuators."""
+        return float(np.mean(self.torque))
+
+    def to_dict(self) -> dict[str, Any]:
+        """JSON-ready: the fields and ``mean_abs_torque``."""
+        return {**asdict(self), "mean_abs_torque": self.mean_abs_torque}
 
 
 def model_predictor(model: BaseAlgorithm) -> Predictor:

@@ -62,6 +62,35 @@ class AlgoSpec:
 
 
 @dataclass(frozen=True)
+class ThesisBar:
+    """A pass mark that a suite's thesis runs must reach (issue 35), checked by ``sb3-gps-bench report`` from
+    each run's ``extra.thesis`` (:func:`sb3_gps.bench.runner.thesis_record`).
+
+    A run passes when its deterministic policy, in the episodes from the training start that differ only by the
+    motor noise, passes the env's health check at every step in at least ``min_healthy_fraction`` of them and
+    its mean cost is at most ``max_cost_ratio`` times the reference's.
+
+    :param algos: the registered algorithms the mark binds (the others are reported without a verdict).
+    :param reference: ``"initial_example"`` (the DDP nominal's cost) or ``"guiding_samples"`` (the mean cost
+        of the guiding distribution's samples in the env).
+    :param max_cost_ratio: the largest mean cost, as a multiple of the reference's.
+    :param min_healthy_fraction: the smallest fraction of episodes healthy at every step.
+    :raises ValueError: for a non-positive ratio or a fraction outside ``[0, 1]``.
+    """
+
+    algos: tuple[str, ...]
+    reference: Literal["initial_example", "guiding_samples"]
+    max_cost_ratio: float
+    min_healthy_fraction: float = 0.9
+
+    def __post_init__(self) -> None:
+        if not self.max_cost_ratio > 0.0:
+            raise ValueError(f"max_cost_ratio must be positive, got {self.max_cost_ratio}")
+        if not 0.0 <= self.min_healthy_fraction <= 1.0:
+            raise ValueError(f"min_healthy_fraction must be in [0, 1], got {self.min_healthy_fraction}")
+
+
+@dataclass(frozen=True)
 class Suite:
     """A registered benchmark suite: the runs are ``envs x algos x seeds``.
 
@@ -75,6 +104,8 @@ class Suite:
     :param gps: GPS constructor settings.
     :param hidden_sweep: a sweep axis over the policy's hidden units: each size is a run of its own
         (``gps.hidden = (h,)``, label suffix ``-hH``); empty (default) for no sweep.
+    :param bars: the pass marks its runs are checked against in the report (:class:`ThesisBar`); empty
+        (default) for none.
     """
 
     name: str
@@ -86,6 +117,7 @@ class Suite:
     evaluation: EvalSettings = field(default_factory=EvalSettings)
     gps: GPSSettings = field(default_factory=GPSSettings)
     hidden_sweep: tuple[int, ...] = ()
+    bars: tuple[ThesisBar, ...] = ()
 
 
 ALGORITHMS: dict[str, AlgoSpec] = {}
@@ -462,6 +494,8 @@ register_suite(
         budget=THESIS_BUDGET,
         evaluation=THESIS_EVALUATION,
         gps=GPSSettings(n_conditions=1, horizon=500, n_samples=40, rollouts=10, hidden=(50,)),
+        # "ISGPS successfully learned each gait, matching the reward of the initial example" (issue 35, point 3)
+        bars=(ThesisBar(("isgps",), "initial_example", 1.1),),
     )
 )
 register_suite(
@@ -476,5 +510,7 @@ register_suite(
         evaluation=THESIS_EVALUATION,
         gps=GPSSettings(n_conditions=1, horizon=500, n_samples=40, rollouts=10, cost_weighted_rollouts=1000),
         hidden_sweep=(5, 10, 20, 50, 100),
+        # "the variational and constrained GPS algorithms could learn effective controllers" (issue 35, point 4)
+        bars=(ThesisBar(("cgps", "vgps"), "guiding_samples", 1.2),),
     )
 )

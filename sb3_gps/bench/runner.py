@@ -1,6 +1,10 @@
 """Running a suite: one deterministic directory and one atomic result per run, resumable, in parallel.
 
-A run's directory is ``OUT/suite/env/algo/seedN`` (:attr:`RunSpec.run_dir`). Its ``result.json`` is written
+A run's directory is ``OUT/suite/env/algo/seedN`` (:attr:`RunSpec.run_dir`): the final ``model.zip``
+(:func:`load_run_model` loads it back), TensorBoard logs and ``result.json``, which records the training start's
+``qpos``/``qvel`` so that the policy can be re-evaluated from it (:func:`sb3_gps.evaluation.evaluate_from_state`).
+In suites with the thesis' measure (``EvalSettings.training_start_samples``) a GPS run also records what the
+thesis' figures and bars need (``extra.thesis``, :class:`TrainingStartCurve`). ``result.json`` is written
 once, at the end, to a temporary file that is then ``os.replace``-d into place, so a result is either
 complete or absent. A run with a result is never run again; one without (interrupted) is cleared and run
 from the start. Executors: in-process (``jobs=1``), a ``spawn`` process pool (``jobs>1``, each worker
@@ -20,19 +24,48 @@ from collections.abc import Callable, Iterable, Sequence
 from concurrent.futures import as_completed
 from dataclasses import asdict, replace
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
+import gymnasium as gym
 import numpy as np
+from stable_baselines3.common.base_class import BaseAlgorithm
+from stable_baselines3.common.callbacks import BaseCallback
 
 from sb3_gps.bench.config import Budget, RunSpec
+from sb3_gps.bench.evaluation import (
+    InitialExample,
+    StartSamples,
+    env_steps,
+    episode_result,
+    evaluate_start_episodes,
+    iterations,
+    model_predictor,
+    sample_guiding_distribution,
+    sim_steps,
+    summarize,
+    training_start_state,
+)
 from sb3_gps.bench.hyperparameters import constructor_settings
 from sb3_gps.bench.processes import SINGLE_THREAD_ENV, single_threaded_pool
 from sb3_gps.bench.registry import ALGORITHMS, Suite
+from sb3_gps.dynamics.base import Array
+from sb3_gps.evaluation import StartStateEpisode
+
+if TYPE_CHECKING:
+    from sb3_gps.bench.callbacks import BenchCallback
+    from sb3_gps.bench.evaluation import EvalSummary
 
 logger = logging.getLogger(__name__)
 
-RESULT_VERSION = 1
-"""Version of the ``result.json`` layout."""
+RESULT_VERSION = 2
+"""Version of the ``result.json`` layout (2: ``training_start``, ``conditions``, ``model`` and ``extra.thesis``)."""
+
+MODEL_FILE = "model.zip"
+"""The run's final model, beside its ``result.json``."""
+
+EPISODE_FILE = "training_start_episode.npz"
+"""A thesis run's first training-start episode of its final policy (``states``, ``actions``, ``noise_seed``),
+beside its ``result.json``: what the report's GIF shows."""
 
 UNBOUNDED_TIMESTEPS = 10**12
 """``total_timesteps`` passed to ``learn`` when the budget callback, not SB3, stops the run."""
@@ -130,6 +163,171 @@ def plan_runs(
     ]
 
 
+def _state_record(env_id: str, x: Array) -> dict[str, list[float]]:
+    """``{"qpos": [...], "qvel": [...]}`` of a state ``[qpos, qvel, ...]`` of ``env_id``."""
+    env = gym.make(env_id)
+    nq, nv = int(env.unwrapped.model.nq), int(env.unwrapped.model.nv)  # type: ignore[attr-defined]
+    env.close()
+    return {"qpos": [float(v) for v in x[:nq]], "qvel": [float(v) for v in x[nq : nq + nv]]}
+
+
+def training_start(model: BaseAlgorithm, spec: RunSpec) -> tuple[Array, dict[str, Any]]:
+    """The run's training start ``[qpos, qvel]`` and its ``result.json`` record.
+
+    A GPS-family run starts where its class planned its first condition (``model.conditions[0]``); the other
+    runs at the reset state of ``EvalSettings.training_start_seed``, the GPS classes' default first condition.
+
+    :param model: the run's model.
+    :param spec: the run.
+    :return: the state and ``{"qpos", "qvel", "source", "reset_seed"}``.
+    """
+    if ALGORITHMS[spec.algo].family == "gps":
+        x = np.asarray(model.conditions[0], dtype=np.float64)  # type: ignore[attr-defined]
+        source = "the GPS class' first condition (model.conditions[0])"
+    else:
+        x = training_start_state(spec.env_id, spec.evaluation)
+        source = "the env's reset state of training_start_seed"
+    record = {**_state_record(spec.env_id, x), "source": source, "reset_seed": spec.evaluation.training_start_seed}
+    return np.concatenate([record["qpos"], record["qvel"]]), record
+
+
+class TrainingStartCurve(BaseCallback):
+    """The thesis' figures' per-iteration record of a GPS run (Figs. 5.4-5.5: the cost of each iteration's policy).
+
+    At the end of every collection phase (the initialization, then each iteration) the current deterministic
+    policy runs its ``settings.training_start_samples`` episodes from the training start
+    (:func:`~sb3_gps.bench.evaluation.evaluate_start_episodes`), one point of ``points``. At the first, the
+    first condition's initial trajectory distribution (before any GPS class adapts it) gives the initial
+    example (:class:`~sb3_gps.bench.evaluation.InitialExample`) and ``guiding_samples`` guiding samples in the
+    env (:func:`~sb3_gps.bench.evaluation.sample_guiding_distribution`, the same noise seeds as the policy's
+    episodes first). Their wall time is added to the bench callback's ``eval_seconds``, so that it counts
+    neither in the budget nor on the ``wall_s`` axis.
+
+    :param spec: the run.
+    :param start_state: the training start ``[qpos, qvel]``.
+    :param bench: the run's :class:`~sb3_gps.bench.callbacks.BenchCallback` (its clock and evaluation time).
+    :param guiding_samples: how many guiding samples to run (0: none).
+    """
+
+    def __init__(self, spec: RunSpec, start_state: Array, bench: BenchCallback, guiding_samples: int) -> None:
+        super().__init__(verbose=0)
+        self.spec = spec
+        self.start_state = np.asarray(start_state, dtype=np.float64)
+        self.bench = bench
+        self.guiding_samples = int(guiding_samples)
+        self.points: list[dict[str, Any]] = []
+        self.initial_example: InitialExample | None = None
+        self.guiding: StartSamples | None = None
+
+    def _on_step(self) -> bool:
+        return True
+
+    def _on_rollout_end(self) -> None:
+        t0 = time.perf_counter()
+        settings, env_id = self.spec.evaluation, self.spec.env_id
+        if not self.points:
+            controllers = list(getattr(self.model, "controllers", []))  # the baselines without distributions: none
+            if controllers:
+                self.initial_example = InitialExample.of(controllers[0], env_id)
+                if self.guiding_samples > 0:
+                    first = settings.training_start_noise_seed
+                    seeds = list(range(first, first + self.guiding_samples))
+                    self.guiding = sample_guiding_distribution(controllers[0], env_id, self.start_state, seeds)
+        episodes = evaluate_start_episodes(model_predictor(self.model), env_id, settings, self.start_state)
+        self.points.append(
+            {
+                "iteration": iterations(self.model, self.bench.rollouts),
+                "env_steps": env_steps(self.model),
+                "sim_steps": sim_steps(self.model),
+                "wall_s": self.bench.elapsed(),
+                **StartSamples.of(episodes).summary(),
+            }
+        )
+        self.bench.eval_seconds += time.perf_counter() - t0
+
+
+def _ratio(value: float, reference: float | None) -> float | None:
+    """``value / reference``, or ``None`` without a positive finite reference."""
+    if reference is None or not np.isfinite(reference) or reference <= 0.0:
+        return None
+    return float(value / reference)
+
+
+def thesis_record(
+    spec: RunSpec,
+    episodes: list[StartStateEpisode],
+    final: EvalSummary,
+    curve: TrainingStartCurve | None,
+) -> dict[str, Any]:
+    """``extra.thesis`` of a run: what the thesis' figures and the issue's bars need.
+
+    :param spec: the run.
+    :param episodes: the final policy's training-start episodes (:class:`~sb3_gps.evaluation.StartStateEpisode`).
+    :param final: the final evaluation on the held-out reset seeds (:class:`~sb3_gps.bench.evaluation.EvalSummary`).
+    :param curve: the run's per-iteration record, or ``None`` (runs outside the GPS family).
+    :return: ``{"horizon", "policy", "held_out", "initial_example", "guiding_samples",
+        "cost_ratio_initial_example", "cost_ratio_guiding", "curve", "episode_file"}`` (see
+        ``docs/guides/benchmark_cli.md``).
+    """
+    policy = StartSamples.of(episodes)
+    example = None if curve is None else curve.initial_example
+    guiding = None if curve is None else curve.guiding
+    return {
+        "horizon": spec.evaluation.cost_horizon,
+        "policy": policy.to_dict(),
+        "held_out": {
+            "seeds": list(spec.evaluation.seeds),
+            "episodes": len(final.episodes),
+            "falls": int(sum(e.fell for e in final.episodes)),
+            "fall_rate": float(final.fall_rate),
+        },
+        "initial_example": None if example is None else example.to_dict(),
+        "guiding_samples": None if guiding is None else guiding.to_dict(),
+        "cost_ratio_initial_example": _ratio(policy.cost_mean, None if example is None else example.cost),
+        "cost_ratio_guiding": _ratio(policy.cost_mean, None if guiding is None else guiding.cost_mean),
+        "curve": [] if curve is None else curve.points,
+        "episode_file": EPISODE_FILE,
+    }
+
+
+def load_run_model(run_dir: Path | str) -> BaseAlgorithm:
+    """The final model of a finished run, loaded by the class its ``result.json`` records (``model.class``).
+
+    A normalized SB3 baseline gets its ``vecnormalize.pkl`` statistics back (frozen), so that
+    :func:`sb3_gps.evaluation.deterministic_predictor` applies them.
+
+    :param run_dir: the run's directory (:attr:`RunSpec.run_dir`).
+    :return: the model.
+    :raises FileNotFoundError: if the run has no result or no model.
+    :raises ValueError: for a result written before the model's class was recorded (version 1).
+    """
+    import importlib
+
+    run_dir = Path(run_dir)
+    result_path = run_dir / "result.json"
+    if not result_path.is_file():
+        raise FileNotFoundError(f"{run_dir} has no result.json: the run has not finished")
+    result = json.loads(result_path.read_text())
+    if "model" not in result:
+        raise ValueError(f"{result_path} (version {result.get('version')}) does not record the model's class")
+    module, _, name = result["model"]["class"].rpartition(".")
+    cls = getattr(importlib.import_module(module), name)
+    path = run_dir / result["model"]["file"]
+    if not path.is_file():
+        raise FileNotFoundError(f"{path} is missing")
+    norm = run_dir / "vecnormalize.pkl"
+    if not norm.is_file():
+        model: BaseAlgorithm = cls.load(path, device="cpu")
+        return model
+    from stable_baselines3.common.vec_env import DummyVecEnv, VecNormalize
+
+    env_id = result["spec"]["env_id"]
+    venv = VecNormalize.load(str(norm), DummyVecEnv([lambda: gym.make(env_id)]))
+    venv.training, venv.norm_reward = False, False
+    model = cls.load(path, env=venv, device="cpu")
+    return model
+
+
 def _spec_dict(spec: RunSpec) -> dict[str, Any]:
     d = asdict(spec)
     d["out"] = str(spec.out)
@@ -142,9 +340,14 @@ def execute_run(spec: RunSpec) -> dict[str, Any]:
     """Run one benchmark run to its budget, evaluate it and write its result (or return the existing one).
 
     Writes under :attr:`RunSpec.run_dir`: ``tb/`` (TensorBoard: the evaluation curves, see
-    :mod:`sb3_gps.bench.callbacks`, and the algorithm's own logs), ``model.zip`` (and ``vecnormalize.pkl``
-    for normalized SB3 baselines) and, last and atomically, ``result.json`` (with the model's constructor
-    settings under ``hyperparameters``, :func:`~sb3_gps.bench.hyperparameters.constructor_settings`).
+    :mod:`sb3_gps.bench.callbacks`, and the algorithm's own logs), ``model.zip`` (the kept policy; and
+    ``vecnormalize.pkl`` for normalized SB3 baselines), in suites with the thesis' measure
+    :data:`EPISODE_FILE`, and, last and atomically, ``result.json``: the model's constructor settings under
+    ``hyperparameters`` (:func:`~sb3_gps.bench.hyperparameters.constructor_settings`), the training start
+    (``training_start``: ``qpos``, ``qvel``, :func:`training_start`), a GPS run's ``conditions`` (``qpos``,
+    ``qvel`` of each), ``model`` (its file and class, :func:`load_run_model`) and, with the thesis' measure,
+    ``extra.training_start`` (the benchmark's summary of it), ``extra.training_start_last`` (of the last policy,
+    under a keep-best rule) and ``extra.thesis`` (:func:`thesis_record`).
 
     :param spec: the run.
     :return: the result (with ``"skipped": True`` when it had finished before).
@@ -157,7 +360,6 @@ def execute_run(spec: RunSpec) -> dict[str, Any]:
             )
         return {**done, "skipped": True}
     import torch as th
-    from stable_baselines3.common.callbacks import BaseCallback
 
     from sb3_gps.bench.callbacks import BenchCallback, EvalWriters
     from sb3_gps.callbacks import KeepBestPolicy
@@ -182,6 +384,13 @@ def execute_run(spec: RunSpec) -> dict[str, Any]:
         if algo.family == "sb3" and spec.budget.sim_steps is not None:
             total = spec.budget.sim_steps  # model-free: simulated steps are env steps
         callbacks: list[BaseCallback] = [cb]
+        start_state, start_record = training_start(model, spec)
+        thesis = spec.evaluation.training_start_samples > 0
+        curve: TrainingStartCurve | None = None
+        if thesis and algo.family == "gps":
+            # GPS iterations only: an SB3 baseline's collection phases are a few env steps (A2C, SAC) to a rollout.
+            curve = TrainingStartCurve(spec, start_state, cb, guiding_samples=spec.gps.n_samples)
+            callbacks.append(curve)
         keep: KeepBestPolicy | None = None
         if spec.evaluation.keep_best_seeds:
             keep = KeepBestPolicy(
@@ -196,25 +405,17 @@ def execute_run(spec: RunSpec) -> dict[str, Any]:
         train_s = cb.elapsed()  # periodic evaluations excluded, as in the budget
         if cb.stopped_by is None:
             cb.stopped_by = "total_timesteps"
-        from sb3_gps.bench.evaluation import (
-            env_steps,
-            evaluate_training_start,
-            iterations,
-            model_predictor,
-            sim_steps,
-        )
 
         extra: dict[str, Any] = {}
         if keep is not None:
-            if spec.evaluation.training_start_samples > 0:
+            if thesis:
                 # The thesis plots each iteration's own policy; with one training condition the kept policy
                 # (chosen from other starts) can be the first one, so the last is measured too, before it goes.
-                extra["training_start_last"] = evaluate_training_start(
-                    model_predictor(model), spec.env_id, spec.evaluation
-                ).to_dict()
+                last = evaluate_start_episodes(model_predictor(model), spec.env_id, spec.evaluation, start_state)
+                extra["training_start_last"] = summarize(tuple(episode_result(e) for e in last)).to_dict()
             keep.restore_best()
         final = cb.evaluate_now(None)
-        model.save(run_dir / "model")
+        model.save(run_dir / MODEL_FILE)
         venv = model.get_env()
         if venv is not None and hasattr(venv, "obs_rms"):
             venv.save(str(run_dir / "vecnormalize.pkl"))  # type: ignore[attr-defined]
@@ -222,10 +423,22 @@ def execute_run(spec: RunSpec) -> dict[str, Any]:
             guiding = model.nominal_trajectory_costs()  # type: ignore[attr-defined]
             if guiding:  # the baselines without trajectory distributions have none
                 extra["guiding_cost"] = float(np.mean(guiding))
-        if spec.evaluation.training_start_samples > 0:
-            extra["training_start"] = evaluate_training_start(
-                model_predictor(model), spec.env_id, spec.evaluation
-            ).to_dict()
+        if thesis:
+            episodes = evaluate_start_episodes(model_predictor(model), spec.env_id, spec.evaluation, start_state)
+            extra["training_start"] = summarize(tuple(episode_result(e) for e in episodes)).to_dict()
+            extra["thesis"] = thesis_record(spec, episodes, final, curve)
+            first = episodes[0]
+            np.savez_compressed(
+                run_dir / EPISODE_FILE,
+                states=first.rollout.states[: first.horizon + 1],
+                actions=first.rollout.actions[: first.horizon],
+                noise_seed=first.noise_seed,
+            )
+        conditions = (
+            [_state_record(spec.env_id, x) for x in np.asarray(model.conditions)]  # type: ignore[attr-defined]
+            if algo.family == "gps"
+            else None
+        )
 
         result = {
             "version": RESULT_VERSION,
@@ -245,6 +458,9 @@ def execute_run(spec: RunSpec) -> dict[str, Any]:
                 else {"rule": "best", "position": keep.best_iteration, "selection_return": keep.best_return}
             ),
             "history": [asdict(p) for p in cb.history],
+            "training_start": start_record,
+            "conditions": conditions,
+            "model": {"file": MODEL_FILE, "class": f"{type(model).__module__}.{type(model).__qualname__}"},
             "extra": extra,
             "host": platform.node(),
             "pid": os.getpid(),
