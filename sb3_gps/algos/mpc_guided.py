@@ -37,12 +37,17 @@ Departures from the thesis, each for a stated reason:
   again once the policy follows.
 * The first iteration (the initialization) is pure teacher (``beta = 1``), as DAgger's; its labels also
   standardize the policy's inputs.
+
+Step 1's episodes are independent, one task each: ``executor="process"`` or ``"ray"`` runs them on parallel
+workers (:mod:`sb3_gps.algos.label_executor`), with bit-identical labels and policy for the same seed,
+because each episode draws its random numbers from its own generator, seeded by ``(seed, k, i)``.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import logging
+import os
 import time
 from dataclasses import dataclass
 from typing import Any
@@ -52,12 +57,20 @@ from stable_baselines3.common.type_aliases import GymEnv
 
 from sb3_gps.algos.base import GuidedPolicySearch, IterationTimes
 from sb3_gps.algos.label_buffer import LabelBuffer
+from sb3_gps.algos.label_executor import (
+    Episode,
+    LabelContext,
+    LabelExecutor,
+    LabelJob,
+    LabelTask,
+    make_label_executor,
+    run_episode,
+    sum_timings,
+)
 from sb3_gps.algos.temperature import temperature_factor_for_covariances
-from sb3_gps.dynamics.base import Array
-from sb3_gps.evaluation import forward_position_index
 from sb3_gps.policies.gaussian_mlp import GaussianMlpPolicy
-from sb3_gps.trajopt.policy_kl import PolicyKLPenalty, gaussian_kl_to_precision
-from sb3_gps.trajopt.teacher import ReplanningTeacher, TeacherSettings, TeacherTimings, guiding_penalty
+from sb3_gps.trajopt.policy_kl import gaussian_kl_to_precision
+from sb3_gps.trajopt.teacher import ReplanningTeacher, TeacherSettings, TeacherTimings
 
 logger = logging.getLogger(__name__)
 
@@ -94,27 +107,24 @@ class MixingSchedule:
 
 
 @dataclass
-class Episode:
-    """One episode of :meth:`MPCGuidedGPS._run_episode`.
+class LabelBatch:
+    """One iteration's labelled episodes (:meth:`MPCGuidedGPS.label_conditions`).
 
-    :param obs: observations at the labelled states ``[n, nobs]``.
-    :param mean: the teacher's mean actions there ``[n, nu]``.
-    :param precision: the teacher's precisions ``[n, nu, nu]``.
-    :param stock_return: the env's own return over the episode.
-    :param steps: steps taken.
-    :param terminated: whether the env ended the episode (its health check).
-    :param forward_distance: the change of the forward position (m), or NaN for envs without one.
-    :param teacher_steps: steps on which the teacher's action was executed.
+    :param episodes: the episodes, in condition order.
+    :param timings: the teacher's time summed over them (worker-seconds: more than ``wall_s`` in parallel).
+    :param task_seconds: each episode's wall seconds where it ran.
+    :param wall_s: the wall seconds of the whole labelling.
     """
 
-    obs: Array
-    mean: Array
-    precision: Array
-    stock_return: float
-    steps: int
-    terminated: bool
-    forward_distance: float
-    teacher_steps: int
+    episodes: list[Episode]
+    timings: TeacherTimings
+    task_seconds: list[float]
+    wall_s: float
+
+    @property
+    def labels(self) -> int:
+        """Labelled states, over every episode."""
+        return sum(ep.obs.shape[0] for ep in self.episodes)
 
 
 class MPCGuidedGPS(GuidedPolicySearch):
@@ -143,11 +153,23 @@ class MPCGuidedGPS(GuidedPolicySearch):
     :param lambda_max: cap of ``lambda`` (default 1: ``-log pi`` never weighs more than ``cost / temperature``).
     :param max_labels: capacity of the aggregated data; the oldest labels are dropped beyond it (default
         200 000).
+    :param executor: where each iteration's labelled episodes run, one task per condition: ``"serial"``
+        (default: in this process, in condition order), ``"process"`` (spawned single-threaded worker
+        processes) or ``"ray"`` (Ray tasks; joins the running Ray, else starts a local one with ``n_workers``
+        CPUs), or a :class:`~sb3_gps.algos.label_executor.LabelExecutor` (e.g. a Ray executor with an
+        ``address``). Every backend gives the same labels and policy for the same seed
+        (:mod:`sb3_gps.algos.label_executor` says when bit for bit). The workers start at the first labelling
+        and live until :meth:`close_executor`. ``load`` restores an executor given by name
+        (``load(..., executor="serial")`` overrides it); one given as an object is not saved, and the loaded
+        model is serial.
+    :param n_workers: worker processes (``"process"``) or local Ray CPUs (``"ray"``); ``None`` (default):
+        ``min(n_conditions, cores)`` processes, all cores for Ray. Only with ``"process"`` or ``"ray"``.
     :param kwargs: the shared settings of :class:`~sb3_gps.algos.base.GuidedPolicySearch` (``temperature``,
         ``initial_action_std``, ``cost``, ``ilqg_settings``, ``policy_fit_iterations``, ``policy_kwargs``,
         ``condition_seed``, ``n_threads``, ``tensorboard_log``, ``verbose``, ``seed``, ...).
-    :raises ValueError: on out-of-range settings, or for ``demonstrations`` / ``conditions`` (the teacher plans
-        from reset states).
+    :raises ValueError: on out-of-range settings, for ``demonstrations`` / ``conditions`` (the teacher plans
+        from reset states), an unknown ``executor`` name, or ``n_workers`` with the serial executor.
+    :raises ImportError: for ``executor="ray"`` without Ray installed.
     """
 
     def __init__(
@@ -167,6 +189,8 @@ class MPCGuidedGPS(GuidedPolicySearch):
         lambda_min: float = 1e-4,
         lambda_max: float = 1.0,
         max_labels: int = 200_000,
+        executor: str | LabelExecutor = "serial",
+        n_workers: int | None = None,
         **kwargs: Any,
     ) -> None:
         for name in ("demonstrations", "conditions"):
@@ -181,6 +205,18 @@ class MPCGuidedGPS(GuidedPolicySearch):
             )
         if max_labels < 1:
             raise ValueError(f"max_labels must be >= 1, got {max_labels}")
+        if executor == "serial" and n_workers not in (None, 1):
+            raise ValueError(
+                f"n_workers={n_workers} needs executor='process' or 'ray'; 'serial' runs one task at a time"
+            )
+        self.executor = executor
+        self.n_workers = n_workers
+        # Built by _setup_model (so a bad name, or Ray missing, fails at construction, and a loaded model's
+        # comes from its restored settings), or at first use; never saved (it may hold live workers).
+        self._label_executor: LabelExecutor | None = None
+        # The root of the per-(iteration, condition) generators of the labelled episodes: the seed, or fresh
+        # entropy without one (saved with the model, so that a loaded run continues the same draws).
+        self.label_seed = int(np.random.SeedSequence(kwargs.get("seed")).entropy)  # type: ignore[arg-type]
         self.teacher_settings = teacher_settings
         self.resample_conditions = bool(resample_conditions)
         self.mixing = MixingSchedule() if mixing is None else mixing
@@ -198,6 +234,42 @@ class MPCGuidedGPS(GuidedPolicySearch):
         self._teacher_temperature = float("nan")
         super().__init__(policy, env, n_conditions=n_conditions, horizon=horizon, **kwargs)
 
+    # ------------------------------------------------------------------ the executor
+    def _setup_model(self) -> None:
+        """The shared setup, then the label executor of a model that can train (SB3 hook, also called by
+        ``load`` once the saved settings are back)."""
+        super()._setup_model()
+        self.close_executor()
+        if self.dynamics is not None:
+            self._label_executor = self._make_executor()
+
+    def _make_executor(self) -> LabelExecutor:
+        if isinstance(self.executor, LabelExecutor):
+            if self.n_workers is not None:
+                raise ValueError("n_workers is set on the LabelExecutor itself; pass it there, not to MPCGuidedGPS")
+            return self.executor
+        if not isinstance(self.executor, str):
+            raise TypeError(
+                f"executor must be 'serial', 'process', 'ray' or a LabelExecutor, got {type(self.executor).__name__}"
+            )
+        # A saved model's workers do not constrain ``load(..., executor="serial")``.
+        workers = None if self.executor == "serial" else self.n_workers
+        if self.executor == "process" and workers is None:
+            workers = min(self.n_conditions, os.cpu_count() or 1)  # more workers than tasks would idle
+        return make_label_executor(self.executor, workers)
+
+    @property
+    def label_executor(self) -> LabelExecutor:
+        """Where the labelled episodes run (built from :attr:`executor` and :attr:`n_workers` at first use)."""
+        if self._label_executor is None:
+            self._label_executor = self._make_executor()
+        return self._label_executor
+
+    def close_executor(self) -> None:
+        """Stop the label executor's workers, if any (the next labelling starts new ones)."""
+        if self._label_executor is not None:
+            self._label_executor.close()
+
     # ------------------------------------------------------------------ pieces
     @property
     def initialized(self) -> bool:
@@ -214,7 +286,7 @@ class MPCGuidedGPS(GuidedPolicySearch):
 
         It plans the unscaled cost, so that its iLQG behaves exactly as the teacher benchmark's (iLQG's
         regularization is not scale-free), and returns covariances ``temperature * Q_uu^{-1}``; the policy
-        term is scaled by the temperature instead (:meth:`_policy_penalty`), which gives the same labels as
+        term is scaled by the temperature instead (the job's ``penalty_weight``), which gives the same labels as
         planning ``cost / temperature - lambda log pi``.
         """
         if self._teacher is None or self._teacher_temperature != self.temperature:
@@ -229,84 +301,62 @@ class MPCGuidedGPS(GuidedPolicySearch):
         first = self.condition_seed + (iteration * n if self.resample_conditions else 0)
         return list(range(first, first + n))
 
-    def _policy_penalty(self) -> PolicyKLPenalty:
-        """``temperature * lambda / 2 |u - mu_theta(x)|^2_{Sigma_pi^-1}`` over the teacher's window: ``-lambda log pi``
-        up to a constant, in the units of the unscaled cost the teacher plans."""
-        mean_fn, jac_fn = self._policy_fns()
-        return guiding_penalty(
-            self.lam * self.temperature,
-            np.linalg.inv(self.policy.action_covariance()),
-            mean_fn,
-            jac_fn,
-            self._dyn().state_add,
-            self.teacher().settings.horizon,
+    def _label_job(self, iteration: int, beta: float) -> LabelJob:
+        """What every labelled episode of iteration ``iteration`` shares: the policy and ``lambda`` as they are."""
+        dyn = self._dyn()
+        return LabelJob(
+            env_spec=dyn.env.unwrapped.spec,
+            model_digest=dyn.model_digest(),
+            cost=self._cost(),
+            teacher_settings=self.teacher().settings,
+            policy=self.policy,
+            # -lambda log pi in the units of the unscaled cost the teacher plans (see teacher()).
+            penalty_weight=self.lam * self.temperature,
+            beta=float(beta),
+            noise_scale=self.exploration_std * self._half_control_range(),
+            horizon=self.horizon,
+            root_seed=self.label_seed,
+            iteration=int(iteration),
         )
 
-    def _run_episode(self, seed: int, beta: float, label: bool) -> Episode:
-        """One episode on the env itself from reset seed ``seed``, mixing teacher and policy actions.
+    def label_conditions(self, iteration: int, beta: float) -> LabelBatch:
+        """Iteration ``iteration``'s labelled episodes, one task per condition on :attr:`label_executor`, with
+        the current policy and ``lambda``. Changes nothing in the model but its dynamics' count of simulated
+        steps (``learn`` calls it; exposed for benchmarks and inspection).
 
-        :param seed: the reset seed.
-        :param beta: probability of executing the teacher's mean (else the policy's).
-        :param label: ask the teacher at every visited state (``False`` with ``beta = 0``: a pure policy
-            episode, noise-free, for the logs).
-        :return: the episode.
+        :param iteration: the iteration, which gives the reset seeds and the episodes' generators (0 is the
+            initialization).
+        :param beta: the probability of executing the teacher's action (else the policy's).
+        :return: the episodes, in condition order, and their times.
         """
         dyn = self._dyn()
-        env: Any = dyn.env.unwrapped
-        x = dyn.initial_state(seed=seed)  # resets the env
-        obs = np.asarray(env._get_obs(), dtype=np.float64)
-        penalty = self._policy_penalty() if label else None
-        teacher = self.teacher() if label else None
-        if teacher is not None:
-            teacher.reset(x, policy_penalty=penalty)
-        noise_scale = self.exploration_std * self._half_control_range() if label else np.zeros(dyn.nu)
-        fwd = forward_position_index(dyn.model)
-        x_start = float(x[fwd]) if fwd is not None else float("nan")
-        rows_obs, rows_mean, rows_prec = [], [], []
-        total, steps, teacher_steps, terminated = 0.0, 0, 0, False
-        for t in range(self.horizon):
-            a_policy = self.policy.mean_numpy(obs[None])[0]
-            if teacher is not None:
-                lab = teacher.label(t, x, penalty)
-                rows_obs.append(obs)
-                rows_mean.append(lab.mean)
-                rows_prec.append(lab.precision)
-                use_teacher = bool(self.rng.random() < beta)
-                action = lab.mean if use_teacher else a_policy
-                teacher_steps += use_teacher
-                action = action + noise_scale * self.rng.standard_normal(dyn.nu)
-            else:
-                action = a_policy
-            obs, reward, terminated, _, _ = env.step(action)
-            obs = np.asarray(obs, dtype=np.float64)
-            d = env.data
-            x = np.concatenate([d.qpos, d.qvel, d.act]).astype(np.float64)
-            total += float(reward)
-            steps += 1
-            if terminated or not np.all(np.isfinite(x)):
-                terminated = True
-                break
-        dyn.simulated_steps += steps
-        self._pending_steps += steps
-        nu, nobs = dyn.nu, obs.shape[0]
-        return Episode(
-            obs=np.asarray(rows_obs).reshape(-1, nobs),
-            mean=np.asarray(rows_mean).reshape(-1, nu),
-            precision=np.asarray(rows_prec).reshape(-1, nu, nu),
-            stock_return=total,
-            steps=steps,
-            terminated=bool(terminated),
-            forward_distance=float(x[fwd]) - x_start if fwd is not None else float("nan"),
-            teacher_steps=teacher_steps,
+        job = self._label_job(iteration, beta)
+        tasks = [LabelTask(condition=i, reset_seed=seed) for i, seed in enumerate(self._seeds(iteration))]
+        steps_before = dyn.simulated_steps
+        t0 = time.perf_counter()
+        results = self.label_executor.run(job, tasks, LabelContext(dyn, self.teacher()))
+        wall = time.perf_counter() - t0
+        # The same count on every backend: workers simulate on their own dynamics; the serial executor's steps
+        # were counted here already, so this sets the value they left.
+        dyn.simulated_steps = steps_before + sum(r.simulated_steps for r in results)
+        return LabelBatch(
+            episodes=[r.episode for r in results],
+            timings=sum_timings([r.timings for r in results]),
+            task_seconds=[r.seconds for r in results],
+            wall_s=wall,
         )
 
-    def _collect(self, iteration: int, beta: float) -> tuple[list[Episode], TeacherTimings, float]:
-        """The iteration's labelled episodes, the teacher's time in them and their wall time."""
-        teacher = self.teacher()
-        teacher.reset_timings()
-        t0 = time.perf_counter()
-        episodes = [self._run_episode(seed, beta, label=True) for seed in self._seeds(iteration)]
-        return episodes, teacher.timings, time.perf_counter() - t0
+    def _collect(self, iteration: int, beta: float) -> LabelBatch:
+        """The iteration's labelled episodes, their env steps counted for ``learn``."""
+        batch = self.label_conditions(iteration, beta)
+        self._pending_steps += sum(ep.steps for ep in batch.episodes)
+        return batch
+
+    def _policy_episode(self, seed: int) -> Episode:
+        """A noise-free episode of the policy's mean from reset seed ``seed`` (for the logs), in this process."""
+        episode = run_episode(self._dyn(), self.policy, seed, self.horizon)
+        self._pending_steps += episode.steps
+        return episode
 
     def _add_labels(self, episodes: list[Episode], iteration: int) -> int:
         if self.labels is None:
@@ -374,7 +424,8 @@ class MPCGuidedGPS(GuidedPolicySearch):
         standardization and the first fit."""
         t0 = time.perf_counter()
         self._calibrate()
-        episodes, timings, _ = self._collect(0, beta=1.0)
+        batch = self._collect(0, beta=1.0)
+        episodes, timings = batch.episodes, batch.timings
         self._add_labels(episodes, 0)
         if not self.initialized:
             raise RuntimeError("the teacher produced no finite labels in the first iteration")
@@ -393,10 +444,13 @@ class MPCGuidedGPS(GuidedPolicySearch):
         k = self.iteration + 1  # the initialization was iteration 0
         beta = self.mixing.beta(k)
         times = IterationTimes()
-        episodes, timings, wall = self._collect(k, beta)
+        batch = self._collect(k, beta)
+        episodes, timings, wall = batch.episodes, batch.timings, batch.wall_s
+        # Summed over the tasks: worker-seconds, which exceed the wall time when the tasks run in parallel.
         times.trajopt = timings.label_s + timings.initial_s
         times.fd = timings.fd_s
-        times.sampling = wall - (timings.label_s + timings.initial_s)
+        times.sampling = sum(batch.task_seconds) - (timings.label_s + timings.initial_s)
+        times.extra["label_wall_s"] = wall
         times.extra["backward_s"] = timings.backward_s
         times.extra["line_search_s"] = timings.line_search_s
         rejected = self._add_labels(episodes, k)
@@ -407,7 +461,7 @@ class MPCGuidedGPS(GuidedPolicySearch):
         self.lam = self._dual_step(self.lam, kl)
         self.episodes_total += len(episodes)
         t0 = time.perf_counter()
-        policy_episodes = [self._run_episode(seed, 0.0, label=False) for seed in self._seeds(k)]
+        policy_episodes = [self._policy_episode(seed) for seed in self._seeds(k)]
         times.extra["policy_eval_s"] = time.perf_counter() - t0
         rec = self.logger.record
         rec("gps/beta", beta)
@@ -449,5 +503,9 @@ class MPCGuidedGPS(GuidedPolicySearch):
         self.labels.load_arrays(arrays)
 
     def _excluded_save_params(self) -> list[str]:
-        """The labels travel in :attr:`gps_state` (tensors); the teacher is rebuilt."""
-        return [*super()._excluded_save_params(), "labels", "_teacher", "_teacher_temperature"]
+        """The labels travel in :attr:`gps_state` (tensors); the teacher and the label executor (live
+        workers) are rebuilt, the executor from its name; an executor object is not saved."""
+        excluded = [*super()._excluded_save_params(), "labels", "_teacher", "_teacher_temperature", "_label_executor"]
+        if not isinstance(self.executor, str):
+            excluded.append("executor")
+        return excluded
