@@ -1,7 +1,8 @@
 """Train MPCGuidedGPS on a stock MuJoCo env within a wall-clock budget and judge it as the hopping/walking
-issue asks.
+issue asks; a long run checkpoints after every iteration and continues bit for bit with ``--resume``.
 
-Training stops before the iteration that would overrun ``--budget-minutes`` (planning included); the policy
+Training stops before the iteration that would overrun ``--budget-minutes`` (planning included; the last
+iteration's duration is the estimate of the next one's), or after ``--max-iterations`` iterations; the policy
 kept is the best by held-out return on seeds 2000-2004 (:class:`~sb3_gps.callbacks.KeepBestPolicy`), which
 are disjoint from the training reset seeds (``0 .. iterations * conditions``) and from the evaluation seeds.
 
@@ -14,162 +15,791 @@ Each iteration's wall time (teacher: finite differences, backward passes, line s
 policy evaluation), label count, lambda, beta and the process' resident memory go to ``iterations.csv``, so
 the memory of a 45-minute run can be checked to stay flat.
 
-Run: ``OPENBLAS_NUM_THREADS=1 .venv/bin/python benchmarks/train_mpc_gps.py --env Hopper-v5 --seed 0``.
-Writes ``model.zip``, ``evaluation.json``, ``iterations.csv`` and TensorBoard logs to ``--out`` (default
-``runs/mpcgps/<env>_seed<seed>``).
+Checkpoints. After the initialization and after every iteration, ``checkpoint.zip`` in the output folder is
+replaced atomically (written beside it, then renamed over it: a run killed at any moment leaves the previous
+iteration's checkpoint whole). It holds the model (policy, label buffer, lambda, the iteration and step
+counters that also place beta on its schedule, the root seed of the per-episode generators), every other
+random state (the algorithm's generator, the env's, the action space's, numpy's and Python's global ones,
+torch's), the budget spent, the simulated-step count, KeepBestPolicy's scores and best policy so far and the
+CSV rows written so far. ``--resume DIR`` continues the run in ``DIR`` (``--out``, if given too, must be
+``DIR``) from its last checkpoint: the same command line plus ``--resume`` gives the same policy and labels,
+bit for bit, as a run never interrupted; a killed run loses at most the iteration it was in. The budget
+counts across resumes: the resumed run stops when the budget spent by all of them reaches
+``--budget-minutes`` (the time of a lost iteration is not charged). The CSV's rows (``wall_s`` counts every
+session) and the TensorBoard run (``tb/mpcgps_1``, against the env-step count and ``time/time_elapsed``)
+continue where the checkpoint left them. The settings that shape training must match the checkpoint's (a
+clear error names any that differ); ``--budget-minutes``, ``--max-iterations``, ``--threads``,
+``--executor``, ``--workers``, ``--verbose`` and the evaluation's settings may change.
+
+Run: ``OPENBLAS_NUM_THREADS=1 .venv/bin/python benchmarks/train_mpc_gps.py --env Hopper-v5 --seed 0``,
+continued after an interruption by the same command with ``--resume runs/mpcgps/Hopper-v5_seed0``.
+Writes ``model.zip``, ``evaluation.json``, ``iterations.csv``, ``checkpoint.zip`` and TensorBoard logs to
+``--out`` (default ``runs/mpcgps/<env>_seed<seed>``).
 """
 
 from __future__ import annotations
 
 import argparse
 import csv
+import dataclasses
+import io
 import json
 import logging
+import os
+import random
 import time
-from dataclasses import asdict
+import zipfile
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
+import torch as th
 from stable_baselines3.common.callbacks import BaseCallback
+
+if TYPE_CHECKING:
+    from sb3_gps import MPCGuidedGPS
+    from sb3_gps.callbacks import KeepBestPolicy
+
+CHECKPOINT_FILE = "checkpoint.zip"
+"""The checkpoint's name in the run's output folder."""
+CHECKPOINT_FORMAT = 1
+"""Version of the checkpoint's layout; a checkpoint of another version is refused."""
+TB_RUN_NAME = "mpcgps"
+"""TensorBoard run name (SB3 writes to ``tb/mpcgps_1``; a resumed run continues there)."""
+SELECTION_SEEDS = tuple(range(2000, 2005))
+"""KeepBestPolicy's held-out reset seeds."""
+CSV_KEYS = (
+    "gps/beta",
+    "gps/lambda",
+    "gps/kl_mean",
+    "gps/labels",
+    "gps/labels_per_s",
+    "gps/teacher_fallbacks",
+    "gps/rollout_return",
+    "gps/rollout_steps",
+    "gps/policy_return",
+    "gps/policy_steps",
+    "gps/policy_forward_velocity",
+    "best/eval_return",
+    "time/trajopt_s",
+    "time/fd_s",
+    "time/backward_s",
+    "time/line_search_s",
+    "time/policy_fit_s",
+    "time/policy_eval_s",
+)
+"""The logged values copied into each CSV row."""
+
+
+class ResumeError(ValueError):
+    """A ``--resume`` folder that cannot be continued (missing, not this script's, or another run's settings),
+    or a fresh run pointed at a folder that already holds a checkpoint."""
 
 
 def resident_mb() -> float:
     """This process' resident memory (MiB), from /proc (Linux)."""
     with open("/proc/self/statm") as f:
         pages = int(f.read().split()[1])
-    import os
-
     return pages * os.sysconf("SC_PAGE_SIZE") / 2**20
 
 
-class IterationLog(BaseCallback):
-    """After every collection phase: one CSV row of the model's logged values, wall time and memory; stops
-    training when the next iteration would overrun the budget (the last one's duration as the estimate)."""
+# ---------------------------------------------------------------------------------------------- settings
+@dataclass(frozen=True)
+class TrainingSettings:
+    """Everything that shapes the training run: a resumed run must have the same values as its checkpoint.
 
-    def __init__(self, path: Path, budget_s: float) -> None:
+    :param env: the registered MuJoCo env id.
+    :param seed: the run's seed (numpy, torch, the exploration noise and mixing draws).
+    :param conditions: episodes per iteration.
+    :param horizon: the longest training episode, in steps.
+    :param teacher_horizon: the teacher's window ``H``, in steps.
+    :param iterations_per_replan: iLQG iterations per replanning.
+    :param teacher_tolerance: relative cost decrease that ends a replanning's iterations (the teacher's
+        ``ilqg_settings.tol_rel_cost``).
+    :param teacher_warm_start_mu: the first ``mu`` of every replanning after an episode's first.
+    :param replan_every: replan every this many steps.
+    :param initial_iterations: iLQG iterations of each episode's first window.
+    :param exploration_std: exploration noise, as a fraction of half the control range.
+    :param beta_decay: DAgger's mixing decay per iteration.
+    :param dual_step_size: the largest change of ``log2 lambda`` per iteration.
+    :param hidden: the policy's hidden layer sizes.
+    :param policy_fit_iterations: L-BFGS iterations per policy fit.
+    :param selection_steps: episode length of KeepBestPolicy's held-out evaluations.
+    """
+
+    env: str = "Hopper-v5"
+    seed: int = 0
+    conditions: int = 4
+    horizon: int = 1000
+    teacher_horizon: int = 80
+    iterations_per_replan: int = 2
+    teacher_tolerance: float = 1e-2
+    teacher_warm_start_mu: float = 1e-3
+    replan_every: int = 2
+    initial_iterations: int = 50
+    exploration_std: float = 0.05
+    beta_decay: float = 0.5
+    dual_step_size: float = 0.1
+    hidden: tuple[int, ...] = (64, 64)
+    policy_fit_iterations: int = 100
+    selection_steps: int = 1000
+
+    def to_json(self) -> dict[str, Any]:
+        """The settings as JSON values (``hidden`` as a list)."""
+        return {**asdict(self), "hidden": list(self.hidden)}
+
+    @classmethod
+    def from_json(cls, values: dict[str, Any]) -> TrainingSettings:
+        """The settings :meth:`to_json` wrote.
+
+        :param values: the JSON object.
+        :return: the settings.
+        :raises ResumeError: if a setting is missing or unknown.
+        """
+        names = {f.name for f in dataclasses.fields(cls)}
+        if set(values) != names:
+            raise ResumeError(
+                f"the checkpoint's settings {sorted(values)} are not this script's {sorted(names)} (another version?)"
+            )
+        return cls(**{**values, "hidden": tuple(values["hidden"])})
+
+    def differences(self, other: TrainingSettings) -> list[str]:
+        """The settings in which ``other`` differs, as ``--flag checkpoint's value (not other's)``.
+
+        :param other: the settings asked for now.
+        :return: one line per differing setting (empty if none differs).
+        """
+        out = []
+        for f in dataclasses.fields(self):
+            mine, theirs = getattr(self, f.name), getattr(other, f.name)
+            if mine != theirs:
+                out.append(f"--{f.name.replace('_', '-')} {mine!r} (this run asks for {theirs!r})")
+        return out
+
+
+@dataclass
+class BudgetProgress:
+    """The wall-clock budget spent by every session of a run, and the last iteration's duration.
+
+    :param spent_s: seconds of training spent so far (all sessions, up to the last checkpoint).
+    :param last_phase_s: the last collection phase's duration: the estimate of the next one's.
+    :param sessions: processes that have trained this run (1 for a run never resumed).
+    """
+
+    spent_s: float = 0.0
+    last_phase_s: float = 0.0
+    sessions: int = 1
+
+    def next_phase_overruns(self, budget_s: float) -> bool:
+        """Whether another phase as long as the last one would end past ``budget_s``.
+
+        :param budget_s: the run's budget in seconds.
+        """
+        return self.spent_s + self.last_phase_s > budget_s
+
+
+# ---------------------------------------------------------------------------------------------- the checkpoint
+@dataclass
+class KeepBestState:
+    """What :class:`~sb3_gps.callbacks.KeepBestPolicy` knows after some evaluations.
+
+    :param best_return: the best mean held-out return so far.
+    :param best_iteration: the iteration of that policy.
+    :param evaluations: ``(iteration, mean held-out return)`` of every evaluation.
+    :param best_policy: that policy's state dict, ``torch.save``'d, or ``None`` before the first evaluation.
+    """
+
+    best_return: float = -np.inf
+    best_iteration: int = -1
+    evaluations: list[tuple[int, float]] = field(default_factory=list)
+    best_policy: bytes | None = None
+
+    def follow(self, keep: KeepBestPolicy, iteration: int, policy: th.nn.Module) -> None:
+        """Take the callback's scores after its evaluation of iteration ``iteration``, and the policy's
+        parameters if that evaluation was a new best (KeepBestPolicy keeps its copy private).
+
+        :param keep: the callback, after its ``on_rollout_end``.
+        :param iteration: the model's iteration.
+        :param policy: the model's policy (the one just evaluated).
+        """
+        if keep.best_iteration == iteration and self.best_iteration != iteration:
+            buffer = io.BytesIO()
+            th.save({k: v.detach().clone() for k, v in policy.state_dict().items()}, buffer)
+            self.best_policy = buffer.getvalue()
+        self.best_return = float(keep.best_return)
+        self.best_iteration = int(keep.best_iteration)
+        self.evaluations = [(int(i), float(s)) for i, s in keep.evaluations]
+
+    def best_state_dict(self) -> dict[str, th.Tensor] | None:
+        """The best policy's state dict, or ``None``."""
+        if self.best_policy is None:
+            return None
+        state: dict[str, th.Tensor] = th.load(io.BytesIO(self.best_policy), weights_only=True)
+        return state
+
+    def restore_into(self, keep: KeepBestPolicy) -> None:
+        """Give the callback these scores back (before training continues), so that it keeps a policy only
+        when it beats this state's best; the best parameters stay here (see :meth:`follow`).
+
+        :param keep: a fresh callback with the same seeds, which does not restore its best at the end.
+        """
+        keep.best_return = self.best_return
+        keep.best_iteration = self.best_iteration
+        keep.evaluations = [(int(i), float(s)) for i, s in self.evaluations]
+
+
+@dataclass
+class RunCheckpoint:
+    """One checkpoint of a run: everything its next iteration reads.
+
+    :param settings: the run's training settings.
+    :param model_zip: the model, as ``model.save`` writes it (policy, labels, lambda, counters, generator).
+    :param progress: the budget spent.
+    :param rows: the CSV rows written so far.
+    :param random_states: the numpy generators' and Python's states (JSON values, see :func:`capture_random_states`).
+    :param torch_random_state: ``torch.get_rng_state()``'s bytes.
+    :param simulated_steps: the dynamics' count of simulated env transitions (not saved with the model).
+    :param keep_best: KeepBestPolicy's state.
+    :param iteration: the model's iteration (also in the model; here to be read without loading it).
+    """
+
+    settings: TrainingSettings
+    model_zip: bytes
+    progress: BudgetProgress
+    rows: list[dict[str, Any]]
+    random_states: dict[str, Any]
+    torch_random_state: bytes
+    simulated_steps: int
+    keep_best: KeepBestState
+    iteration: int
+
+    def write(self, path: Path) -> None:
+        """Replace ``path`` atomically: write a temporary file beside it, flush it to disk, rename it over it.
+
+        :param path: the checkpoint's path.
+        """
+        state = {
+            "format": CHECKPOINT_FORMAT,
+            "settings": self.settings.to_json(),
+            "progress": asdict(self.progress),
+            "rows": self.rows,
+            "random_states": self.random_states,
+            "simulated_steps": self.simulated_steps,
+            "keep_best": {
+                "best_return": self.keep_best.best_return,
+                "best_iteration": self.keep_best.best_iteration,
+                "evaluations": self.keep_best.evaluations,
+            },
+            "iteration": self.iteration,
+        }
+        tmp = path.with_name(path.name + ".tmp")
+        with open(tmp, "wb") as f:
+            # Stored, not deflated: the model zip is compressed already, and a long run's labels are large.
+            with zipfile.ZipFile(f, "w", compression=zipfile.ZIP_STORED) as archive:
+                archive.writestr("state.json", json.dumps(state))
+                archive.writestr("model.zip", self.model_zip)
+                archive.writestr("torch_rng_state.bin", self.torch_random_state)
+                if self.keep_best.best_policy is not None:
+                    archive.writestr("best_policy.pt", self.keep_best.best_policy)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+
+    @classmethod
+    def read(cls, path: Path) -> RunCheckpoint:
+        """The checkpoint :meth:`write` wrote.
+
+        :param path: the checkpoint's path.
+        :return: the checkpoint.
+        :raises ResumeError: if it is missing or not a checkpoint of this script's format.
+        """
+        if not path.is_file():
+            raise ResumeError(f"no checkpoint to resume: {path} does not exist")
+        try:
+            with zipfile.ZipFile(path) as archive:
+                state = json.loads(archive.read("state.json"))
+                model_zip = archive.read("model.zip")
+                torch_state = archive.read("torch_rng_state.bin")
+                names = archive.namelist()
+                best_policy = archive.read("best_policy.pt") if "best_policy.pt" in names else None
+        except (zipfile.BadZipFile, KeyError, json.JSONDecodeError) as e:
+            raise ResumeError(f"{path} is not a checkpoint of train_mpc_gps.py: {e}") from e
+        if state.get("format") != CHECKPOINT_FORMAT:
+            raise ResumeError(
+                f"{path} has checkpoint format {state.get('format')!r}; this script reads {CHECKPOINT_FORMAT}"
+            )
+        keep = state["keep_best"]
+        return cls(
+            settings=TrainingSettings.from_json(state["settings"]),
+            model_zip=model_zip,
+            progress=BudgetProgress(**state["progress"]),
+            rows=list(state["rows"]),
+            random_states=state["random_states"],
+            torch_random_state=torch_state,
+            simulated_steps=int(state["simulated_steps"]),
+            keep_best=KeepBestState(
+                float(keep["best_return"]),
+                int(keep["best_iteration"]),
+                [(int(i), float(s)) for i, s in keep["evaluations"]],
+                best_policy,
+            ),
+            iteration=int(state["iteration"]),
+        )
+
+
+def _to_json(value: Any) -> Any:
+    """A random state as JSON values: arrays become ``{"ndarray": list, "dtype": name}``, tuples lists."""
+    if isinstance(value, np.ndarray):
+        return {"ndarray": value.tolist(), "dtype": value.dtype.str}
+    if isinstance(value, dict):
+        return {k: _to_json(v) for k, v in value.items()}
+    if isinstance(value, list | tuple):
+        return [_to_json(v) for v in value]
+    if isinstance(value, np.integer):
+        return int(value)
+    if isinstance(value, np.floating):
+        return float(value)
+    return value
+
+
+def _from_json(value: Any) -> Any:
+    """Undo :func:`_to_json` (lists stay lists; callers turn them into the tuples their API needs)."""
+    if isinstance(value, dict):
+        if set(value) == {"ndarray", "dtype"}:
+            return np.asarray(value["ndarray"], dtype=np.dtype(value["dtype"]))
+        return {k: _from_json(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_from_json(v) for v in value]
+    return value
+
+
+def simulated_steps(model: MPCGuidedGPS) -> int:
+    """The model's count of simulated env transitions (``time/sim_steps``).
+
+    :param model: a model that can train (one with dynamics).
+    """
+    if model.dynamics is None:
+        raise RuntimeError("the model has no dynamics (loaded without an env)")
+    return int(model.dynamics.simulated_steps)
+
+
+def _generators(model: MPCGuidedGPS) -> dict[str, np.random.Generator]:
+    """The numpy generators a run draws from, by name: the algorithm's (mixing and exploration noise), the
+    env's (reset noise; every episode reseeds it, but SB3 and gymnasium draw from it too) and the action
+    space's (SB3 seeds it)."""
+    if model.dynamics is None:
+        raise RuntimeError("the model has no dynamics (loaded without an env)")
+    return {
+        "algorithm": model.rng,
+        "env": model.dynamics.env.unwrapped.np_random,
+        "action_space": model.action_space.np_random,
+    }
+
+
+def capture_random_states(model: MPCGuidedGPS) -> tuple[dict[str, Any], bytes]:
+    """Every random state the run's next iteration could read.
+
+    :param model: the model being trained.
+    :return: the numpy generators', numpy's global and Python's states as JSON values, and torch's state.
+    """
+    states = {name: _to_json(gen.bit_generator.state) for name, gen in _generators(model).items()}
+    # The legacy global generator: SB3's set_random_seed seeds it, and libraries may draw from it.
+    states["numpy_global"] = _to_json(np.random.get_state())  # noqa: NPY002
+    states["python"] = _to_json(random.getstate())
+    return states, th.get_rng_state().numpy().tobytes()
+
+
+def restore_random_states(model: MPCGuidedGPS, states: dict[str, Any], torch_state: bytes) -> None:
+    """Set every random state :func:`capture_random_states` captured.
+
+    :param model: the loaded model.
+    :param states: the JSON states.
+    :param torch_state: torch's state.
+    """
+    for name, gen in _generators(model).items():
+        gen.bit_generator.state = _from_json(states[name])
+    kind, keys, pos, has_gauss, cached = _from_json(states["numpy_global"])
+    np.random.set_state((kind, keys, pos, has_gauss, cached))  # noqa: NPY002
+    version, internal, gauss_next = states["python"]
+    random.setstate((version, tuple(internal), gauss_next))
+    th.set_rng_state(th.frombuffer(bytearray(torch_state), dtype=th.uint8).clone())
+
+
+# ---------------------------------------------------------------------------------------------- the callback
+class IterationLog(BaseCallback):
+    """After every collection phase: one CSV row of the model's logged values, wall time and memory, then a
+    checkpoint; stops training when the next iteration would overrun the budget (the last one's duration as
+    the estimate) or when ``max_iterations`` iterations have run.
+
+    :param out: the run's output folder (``iterations.csv`` and ``checkpoint.zip`` go there).
+    :param settings: the run's training settings (written into each checkpoint).
+    :param keep: the run's KeepBestPolicy (its state goes into each checkpoint; it must come before this
+        callback in the callback list, so that its evaluation of the phase is in the checkpoint).
+    :param budget_s: the run's wall-clock budget in seconds, over all its sessions.
+    :param max_iterations: stop after this many iterations in total, or ``None``.
+    :param progress: the budget spent by earlier sessions (a resumed run's), or a fresh one.
+    :param rows: the CSV rows of earlier sessions.
+    :param keep_best: KeepBestPolicy's state after earlier sessions (with their best policy), or a fresh one.
+    :param clock: the wall clock in seconds (a monotonic one; tests may pass a fake).
+    """
+
+    def __init__(
+        self,
+        out: Path,
+        settings: TrainingSettings,
+        keep: KeepBestPolicy,
+        budget_s: float,
+        max_iterations: int | None = None,
+        progress: BudgetProgress | None = None,
+        rows: Sequence[dict[str, Any]] = (),
+        keep_best: KeepBestState | None = None,
+        clock: Callable[[], float] = time.perf_counter,
+    ) -> None:
         super().__init__()
-        self.path = path
-        self.budget_s = budget_s
-        self.start = time.perf_counter()
+        self.csv_path = out / "iterations.csv"
+        self.checkpoint_path = out / CHECKPOINT_FILE
+        self.settings = settings
+        self.keep = keep
+        self.budget_s = float(budget_s)
+        self.max_iterations = max_iterations
+        self.progress = BudgetProgress() if progress is None else progress
+        self.rows: list[dict[str, Any]] = [dict(r) for r in rows]
+        self.keep_best = KeepBestState() if keep_best is None else keep_best
+        self.clock = clock
+        self.start = clock()
+        self.spent_before = self.progress.spent_s
         self.last = self.start
-        self.rows: list[dict[str, Any]] = []
-        self.stop = False
+        self.continue_after_phase: bool | None = None
+        self.write_csv()
+
+    def spent_s(self, now: float) -> float:
+        """The budget spent by the run at clock reading ``now`` (earlier sessions included).
+
+        :param now: a reading of :attr:`clock`.
+        """
+        return self.spent_before + (now - self.start)
+
+    def should_stop(self, spent_s: float, phase_s: float, iteration: int) -> bool:
+        """Whether to stop after the phase that ended with ``iteration`` iterations and ``spent_s`` spent.
+
+        :param spent_s: the budget spent.
+        :param phase_s: the phase's duration (the estimate of the next one's).
+        :param iteration: the model's iteration count.
+        """
+        if self.max_iterations is not None and iteration >= self.max_iterations:
+            return True
+        return spent_s + phase_s > self.budget_s
+
+    def _on_training_start(self) -> None:
+        # time/time_elapsed continues across sessions, so that TensorBoard's wall-clock axis does too.
+        self.model.start_time = time.time_ns() - int(self.spent_before * 1e9)
+
+    def _on_rollout_start(self) -> None:
+        self.continue_after_phase = None
 
     def _on_step(self) -> bool:
-        return not self.stop
+        # GPS calls on_step after the phase's work and before on_rollout_end, and only on_step can stop
+        # learn before the next iteration: decide on the first call of the phase.
+        if self.continue_after_phase is None:
+            now = self.clock()
+            iteration = int(getattr(self.model, "iteration", 0))
+            self.continue_after_phase = not self.should_stop(self.spent_s(now), now - self.last, iteration)
+        return self.continue_after_phase
 
     def _on_rollout_end(self) -> None:
-        now = time.perf_counter()
-        logged = self.model.logger.name_to_value
+        now = self.clock()
+        model = self.model
+        logged = model.logger.name_to_value
         row: dict[str, Any] = {
-            "iteration": int(getattr(self.model, "iteration", 0)),
-            "wall_s": round(now - self.start, 2),
+            "iteration": int(getattr(model, "iteration", 0)),
+            "wall_s": round(self.spent_s(now), 2),
             "phase_s": round(now - self.last, 2),
             "rss_mb": round(resident_mb(), 1),
         }
-        for key in (
-            "gps/beta",
-            "gps/lambda",
-            "gps/kl_mean",
-            "gps/labels",
-            "gps/labels_per_s",
-            "gps/teacher_fallbacks",
-            "gps/rollout_return",
-            "gps/rollout_steps",
-            "gps/policy_return",
-            "gps/policy_steps",
-            "gps/policy_forward_velocity",
-            "best/eval_return",
-            "time/trajopt_s",
-            "time/fd_s",
-            "time/backward_s",
-            "time/line_search_s",
-            "time/policy_fit_s",
-            "time/policy_eval_s",
-        ):
+        for key in CSV_KEYS:
             if key in logged:
                 row[key] = round(float(logged[key]), 4)
         self.rows.append(row)
-        keys = sorted({k for r in self.rows for k in r}, key=lambda k: (k not in row, k))
-        with open(self.path, "w", newline="") as f:
+        self.write_csv()
+        self.keep_best.follow(self.keep, row["iteration"], model.policy)
+        self.progress.spent_s = self.spent_s(now)
+        self.progress.last_phase_s = now - self.last
+        if row["iteration"] == 0:
+            # learn dumps the logger after each iteration, not after the initialization (whose values it would
+            # fold into iteration 1's dump); dumping here puts them on disk before the checkpoint that a resume
+            # would start from, which never logs them again.
+            model.logger.dump(step=model.num_timesteps)
+        self.write_checkpoint()
+        self.last = now
+
+    def write_csv(self) -> None:
+        """Rewrite ``iterations.csv`` with every row so far (atomically: a resumed run's rows continue it)."""
+        if not self.rows:
+            return
+        last = self.rows[-1]
+        keys = sorted({k for r in self.rows for k in r}, key=lambda k: (k not in last, k))
+        tmp = self.csv_path.with_name(self.csv_path.name + ".tmp")
+        with open(tmp, "w", newline="") as f:
             writer = csv.DictWriter(f, fieldnames=keys)
             writer.writeheader()
             writer.writerows(self.rows)
-        if now - self.start + (now - self.last) > self.budget_s:
-            self.stop = True
-        self.last = now
+        os.replace(tmp, self.csv_path)
+
+    def write_checkpoint(self) -> None:
+        """Replace the checkpoint with the model's and the run's state now."""
+        model: MPCGuidedGPS = self.model  # type: ignore[assignment]
+        buffer = io.BytesIO()
+        model.save(buffer)
+        states, torch_state = capture_random_states(model)
+        RunCheckpoint(
+            settings=self.settings,
+            model_zip=buffer.getvalue(),
+            progress=dataclasses.replace(self.progress),
+            rows=[dict(r) for r in self.rows],
+            random_states=states,
+            torch_random_state=torch_state,
+            simulated_steps=simulated_steps(model),
+            keep_best=dataclasses.replace(self.keep_best, evaluations=list(self.keep_best.evaluations)),
+            iteration=int(model.iteration),
+        ).write(self.checkpoint_path)
 
 
-def main() -> None:
+class RestoreRandomStates(BaseCallback):
+    """Set a checkpoint's random states when a resumed ``learn`` starts (after SB3's setup, which reseeds
+    and resets the env).
+
+    :param states: the numpy generators', numpy's global and Python's states.
+    :param torch_state: torch's state.
+    """
+
+    def __init__(self, states: dict[str, Any], torch_state: bytes) -> None:
+        super().__init__()
+        self.states = states
+        self.torch_state = torch_state
+
+    def _on_training_start(self) -> None:
+        restore_random_states(self.model, self.states, self.torch_state)  # type: ignore[arg-type]
+
+    def _on_step(self) -> bool:
+        return True
+
+
+# ---------------------------------------------------------------------------------------------- training
+@dataclass
+class TrainingOutcome:
+    """A finished (or budget-exhausted) training session.
+
+    :param model: the model, holding the best policy KeepBestPolicy found.
+    :param keep_best: KeepBestPolicy's final state, with the best policy.
+    :param rows: every CSV row of the run.
+    :param progress: the budget spent by the whole run.
+    """
+
+    model: MPCGuidedGPS
+    keep_best: KeepBestState
+    rows: list[dict[str, Any]]
+    progress: BudgetProgress
+
+
+@dataclass(frozen=True)
+class Resources:
+    """How a session computes, which does not change what it computes: it may differ between the sessions
+    of a run.
+
+    :param threads: simulation threads, or ``None`` for every core.
+    :param executor: where the labelled episodes run: ``"serial"``, ``"process"`` or ``"ray"`` (the same
+        labels and policy on each; see :class:`~sb3_gps.algos.mpc_guided.MPCGuidedGPS`).
+    :param workers: worker processes or Ray CPUs of a parallel executor, or ``None`` for its default.
+    """
+
+    threads: int | None = None
+    executor: str = "serial"
+    workers: int | None = None
+
+
+def build_model(settings: TrainingSettings, out: Path, resources: Resources, verbose: int) -> MPCGuidedGPS:
+    """A fresh model with the run's settings.
+
+    :param settings: the training settings.
+    :param out: the run's output folder (TensorBoard logs go to ``out/tb``).
+    :param resources: threads and label executor.
+    :param verbose: SB3's verbosity.
+    :return: the model.
+    """
     from sb3_gps import MPCGuidedGPS
     from sb3_gps.algos.mpc_guided import MixingSchedule
-    from sb3_gps.bench.config import EvalSettings
-    from sb3_gps.bench.evaluation import evaluate_predictor, model_predictor
-    from sb3_gps.callbacks import KeepBestPolicy
-    from sb3_gps.evaluation import evaluate_policy_episodes
+    from sb3_gps.trajopt.ilqg import ILQGSettings
     from sb3_gps.trajopt.teacher import TeacherSettings
 
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--env", default="Hopper-v5")
-    p.add_argument("--seed", type=int, default=0)
-    p.add_argument("--budget-minutes", type=float, default=45.0)
-    p.add_argument("--conditions", type=int, default=4, help="episodes per iteration")
-    p.add_argument("--horizon", type=int, default=1000, help="longest training episode")
-    p.add_argument("--teacher-horizon", type=int, default=80)
-    p.add_argument("--iterations-per-replan", type=int, default=2)
-    p.add_argument("--replan-every", type=int, default=2)
-    p.add_argument("--exploration-std", type=float, default=0.05)
-    p.add_argument("--beta-decay", type=float, default=0.5)
-    p.add_argument("--dual-step-size", type=float, default=0.1)
-    p.add_argument("--hidden", type=int, nargs="+", default=[64, 64])
-    p.add_argument("--threads", type=int, default=None, help="simulation threads (default: all cores)")
-    p.add_argument("--eval-seed", type=int, default=1000)
-    p.add_argument("--eval-episodes", type=int, default=20)
-    p.add_argument("--out", type=Path, default=None)
-    args = p.parse_args()
-    logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(name)s: %(message)s")
-    out = args.out or Path("runs/mpcgps") / f"{args.env}_seed{args.seed}"
-    out.mkdir(parents=True, exist_ok=True)
-    start = time.perf_counter()
-    settings = TeacherSettings(
-        horizon=args.teacher_horizon,
-        iterations_per_replan=args.iterations_per_replan,
-        replan_every=args.replan_every,
+    teacher = TeacherSettings(
+        horizon=settings.teacher_horizon,
+        iterations_per_replan=settings.iterations_per_replan,
+        ilqg_settings=ILQGSettings(tol_rel_cost=settings.teacher_tolerance),
+        warm_start_mu=settings.teacher_warm_start_mu,
+        replan_every=settings.replan_every,
+        initial_iterations=settings.initial_iterations,
     )
-    model = MPCGuidedGPS(
+    return MPCGuidedGPS(
         "MlpPolicy",
-        args.env,
-        teacher_settings=settings,
-        n_conditions=args.conditions,
-        horizon=args.horizon,
-        exploration_std=args.exploration_std,
-        mixing=MixingSchedule(decay=args.beta_decay),
-        dual_step_size=args.dual_step_size,
-        policy_kwargs={"net_arch": list(args.hidden)},
-        n_threads=args.threads,
-        seed=args.seed,
+        settings.env,
+        teacher_settings=teacher,
+        n_conditions=settings.conditions,
+        horizon=settings.horizon,
+        exploration_std=settings.exploration_std,
+        mixing=MixingSchedule(decay=settings.beta_decay),
+        dual_step_size=settings.dual_step_size,
+        policy_kwargs={"net_arch": list(settings.hidden)},
+        policy_fit_iterations=settings.policy_fit_iterations,
+        n_threads=resources.threads,
+        executor=resources.executor,
+        n_workers=resources.workers,
+        seed=settings.seed,
         tensorboard_log=str(out / "tb"),
-        verbose=1,
+        verbose=verbose,
     )
-    keep = KeepBestPolicy(args.env, seeds=range(2000, 2005))
-    log = IterationLog(out / "iterations.csv", args.budget_minutes * 60.0)
-    model.learn(10**9, callback=[keep, log], tb_log_name="mpcgps")
-    train_s = time.perf_counter() - start
-    model.save(out / "model")
-    seeds = list(range(args.eval_seed, args.eval_seed + args.eval_episodes))
+
+
+def load_checkpoint(out: Path, settings: TrainingSettings) -> RunCheckpoint:
+    """The last checkpoint of the run in ``out``, checked against the settings asked for.
+
+    :param out: the run's output folder.
+    :param settings: the training settings of this session.
+    :return: the checkpoint.
+    :raises ResumeError: if the folder or its checkpoint is missing or unreadable, or the settings differ.
+    """
+    if not out.is_dir():
+        raise ResumeError(f"cannot resume {out}: no such folder")
+    checkpoint = RunCheckpoint.read(out / CHECKPOINT_FILE)
+    differences = checkpoint.settings.differences(settings)
+    if differences:
+        raise ResumeError(
+            f"cannot resume {out}: its checkpoint was trained with other settings: " + "; ".join(differences)
+        )
+    return checkpoint
+
+
+def train(
+    settings: TrainingSettings,
+    out: Path,
+    budget_minutes: float,
+    *,
+    max_iterations: int | None = None,
+    resume: bool = False,
+    resources: Resources | None = None,
+    verbose: int = 1,
+    callbacks: Sequence[BaseCallback] = (),
+    clock: Callable[[], float] = time.perf_counter,
+) -> TrainingOutcome:
+    """Train (or continue training) the run in ``out`` until its budget or iteration count is reached.
+
+    :param settings: the training settings.
+    :param out: the run's output folder (created if needed).
+    :param budget_minutes: the run's wall-clock budget, over all its sessions.
+    :param max_iterations: stop after this many iterations in total, or ``None`` (the budget alone).
+    :param resume: continue from ``out``'s checkpoint instead of starting afresh.
+    :param resources: threads and label executor (default: ``Resources()``, every core, serial labelling).
+    :param verbose: SB3's verbosity.
+    :param callbacks: more SB3 callbacks, called after KeepBestPolicy and before the checkpoint (e.g. a
+        test's fault injection).
+    :param clock: the wall clock the budget is measured with (tests may pass a fake).
+    :return: the outcome: the model with its best policy loaded, and the run's logs.
+    :raises ResumeError: for a bad ``--resume`` folder, or a fresh run in a folder that holds a checkpoint.
+    """
+    import gymnasium as gym
+    from stable_baselines3.common.monitor import Monitor
+    from stable_baselines3.common.vec_env import DummyVecEnv
+
+    from sb3_gps import MPCGuidedGPS
+    from sb3_gps.callbacks import KeepBestPolicy
+
+    if max_iterations is not None and max_iterations < 0:
+        raise ValueError(f"max_iterations must be >= 0, got {max_iterations}")
+    resources = Resources() if resources is None else resources
+    budget_s = budget_minutes * 60.0
+    # The run keeps the best parameters itself (KeepBestState.follow), in the checkpoint across sessions.
+    keep = KeepBestPolicy(settings.env, seeds=SELECTION_SEEDS, max_steps=settings.selection_steps, restore_at_end=False)
+    pre_callbacks: list[BaseCallback] = []
+    if resume:
+        checkpoint = load_checkpoint(out, settings)
+        model = MPCGuidedGPS.load(
+            io.BytesIO(checkpoint.model_zip),
+            # Wrapped as a fresh model wraps its env (SB3's load would say so on stdout, at the saved verbosity).
+            env=DummyVecEnv([lambda: Monitor(gym.make(settings.env))]),
+            n_threads=resources.threads,
+            executor=resources.executor,
+            n_workers=resources.workers,
+            tensorboard_log=str(out / "tb"),
+            verbose=verbose,
+        )
+        if model.dynamics is not None:  # (it has: it was loaded with an env)
+            model.dynamics.simulated_steps = checkpoint.simulated_steps
+        checkpoint.keep_best.restore_into(keep)
+        rows, keep_best = checkpoint.rows, checkpoint.keep_best
+        pre_callbacks.append(RestoreRandomStates(checkpoint.random_states, checkpoint.torch_random_state))
+        progress = dataclasses.replace(checkpoint.progress)
+        reached = max_iterations is not None and model.iteration >= max_iterations
+        finished = reached or progress.next_phase_overruns(budget_s)
+        if not finished:
+            progress.sessions += 1
+    else:
+        if (out / CHECKPOINT_FILE).exists():
+            raise ResumeError(
+                f"{out} already holds a run's checkpoint: pass --resume {out} to continue it, or another --out"
+            )
+        out.mkdir(parents=True, exist_ok=True)
+        model = build_model(settings, out, resources, verbose)
+        progress, rows, keep_best, finished = BudgetProgress(), [], KeepBestState(), False
+    log = IterationLog(out, settings, keep, budget_s, max_iterations, progress, rows, keep_best, clock)
+    try:
+        if not finished:  # (else the budget or the iteration count is reached already)
+            model.learn(
+                10**9,
+                callback=[*pre_callbacks, keep, *callbacks, log],
+                tb_log_name=TB_RUN_NAME,
+                reset_num_timesteps=not resume,
+            )
+    finally:
+        model.close_executor()  # its workers, if any: evaluation does not label
+    best = log.keep_best.best_state_dict()
+    if best is not None:
+        model.policy.load_state_dict(best)  # as KeepBestPolicy restores it at the end of training
+    return TrainingOutcome(model, log.keep_best, log.rows, log.progress)
+
+
+# ---------------------------------------------------------------------------------------------- evaluation
+def evaluate(
+    outcome: TrainingOutcome, settings: TrainingSettings, eval_seed: int, eval_episodes: int, arguments: dict[str, Any]
+) -> dict[str, Any]:
+    """Judge the kept policy as the hopping/walking issue asks.
+
+    :param outcome: the training's outcome.
+    :param settings: the training settings.
+    :param eval_seed: the first evaluation reset seed.
+    :param eval_episodes: evaluation episodes (seeds ``eval_seed ..``).
+    :param arguments: the command line's values, recorded in the summary.
+    :return: the summary written to ``evaluation.json``.
+    """
+    from sb3_gps.bench.config import EvalSettings
+    from sb3_gps.bench.evaluation import evaluate_predictor, model_predictor
+    from sb3_gps.evaluation import evaluate_policy_episodes
+
+    model, rows = outcome.model, outcome.rows
+    seeds = list(range(eval_seed, eval_seed + eval_episodes))
     episodes = evaluate_policy_episodes(
-        lambda o: model.predict(o, deterministic=True)[0], args.env, seeds, horizon=1000, max_steps=1000
+        lambda o: model.predict(o, deterministic=True)[0], settings.env, seeds, horizon=1000, max_steps=1000
     )
-    bench_eval = evaluate_predictor(model_predictor(model), args.env, EvalSettings(seeds=tuple(seeds)))
-    summary = {
-        "env": args.env,
-        "seed": args.seed,
-        "args": {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()},
+    bench_eval = evaluate_predictor(model_predictor(model), settings.env, EvalSettings(seeds=tuple(seeds)))
+    return {
+        "env": settings.env,
+        "seed": settings.seed,
+        "args": arguments,
         "iterations": model.iteration,
-        "kept_iteration": keep.best_iteration,
-        "kept_selection_return": keep.best_return,
-        "train_seconds": train_s,
+        "kept_iteration": outcome.keep_best.best_iteration,
+        "kept_selection_return": outcome.keep_best.best_return,
+        "train_seconds": outcome.progress.spent_s,
+        "sessions": outcome.progress.sessions,
         "num_timesteps": model.num_timesteps,
         "sim_steps": model.dynamics.simulated_steps if model.dynamics is not None else None,
         "labels": len(model.labels) if model.labels is not None else 0,
@@ -179,11 +809,87 @@ def main() -> None:
         "episodes_evaluated": len(episodes),
         "mean_velocity": float(np.mean([e.mean_velocity for e in episodes])),
         "mean_return_1000": float(np.mean([e.total_reward for e in episodes])),
-        "max_rss_mb": max(r["rss_mb"] for r in log.rows) if log.rows else None,
-        "rss_mb_first_last": [log.rows[0]["rss_mb"], log.rows[-1]["rss_mb"]] if log.rows else None,
+        "max_rss_mb": max(r["rss_mb"] for r in rows) if rows else None,
+        "rss_mb_first_last": [rows[0]["rss_mb"], rows[-1]["rss_mb"]] if rows else None,
         "episodes": [asdict(e) for e in episodes],
         "benchmark": {k: v for k, v in bench_eval.to_dict().items() if k != "episodes"},
     }
+
+
+def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
+    """The command line.
+
+    :param argv: the arguments (``None``: ``sys.argv``).
+    :return: the parsed values.
+    """
+    defaults = TrainingSettings()
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--env", default=defaults.env)
+    p.add_argument("--seed", type=int, default=defaults.seed)
+    p.add_argument("--budget-minutes", type=float, default=45.0, help="over all sessions of a resumed run")
+    p.add_argument("--max-iterations", type=int, default=None, help="stop after this many iterations in total")
+    p.add_argument("--conditions", type=int, default=defaults.conditions, help="episodes per iteration")
+    p.add_argument("--horizon", type=int, default=defaults.horizon, help="longest training episode")
+    p.add_argument("--teacher-horizon", type=int, default=defaults.teacher_horizon)
+    p.add_argument("--iterations-per-replan", type=int, default=defaults.iterations_per_replan)
+    p.add_argument("--teacher-tolerance", type=float, default=defaults.teacher_tolerance)
+    p.add_argument("--teacher-warm-start-mu", type=float, default=defaults.teacher_warm_start_mu)
+    p.add_argument("--replan-every", type=int, default=defaults.replan_every)
+    p.add_argument("--initial-iterations", type=int, default=defaults.initial_iterations)
+    p.add_argument("--exploration-std", type=float, default=defaults.exploration_std)
+    p.add_argument("--beta-decay", type=float, default=defaults.beta_decay)
+    p.add_argument("--dual-step-size", type=float, default=defaults.dual_step_size)
+    p.add_argument("--hidden", type=int, nargs="+", default=list(defaults.hidden))
+    p.add_argument("--policy-fit-iterations", type=int, default=defaults.policy_fit_iterations)
+    p.add_argument("--selection-steps", type=int, default=defaults.selection_steps, help="KeepBestPolicy's episodes")
+    p.add_argument("--threads", type=int, default=None, help="simulation threads (default: all cores)")
+    p.add_argument("--executor", choices=("serial", "process", "ray"), default="serial", help="labelling workers")
+    p.add_argument("--workers", type=int, default=None, help="workers of --executor process or ray")
+    p.add_argument("--eval-seed", type=int, default=1000)
+    p.add_argument("--eval-episodes", type=int, default=20)
+    p.add_argument("--out", type=Path, default=None)
+    p.add_argument("--resume", type=Path, default=None, metavar="DIR", help="continue the run in DIR")
+    p.add_argument("--verbose", type=int, default=1, help="SB3's verbosity")
+    return p.parse_args(argv)
+
+
+def settings_from_args(args: argparse.Namespace) -> TrainingSettings:
+    """The training settings of the command line.
+
+    :param args: the parsed command line.
+    :return: the settings.
+    """
+    names = [f.name for f in dataclasses.fields(TrainingSettings)]
+    values = {name: getattr(args, name) for name in names}
+    return TrainingSettings(**{**values, "hidden": tuple(values["hidden"])})
+
+
+def main(argv: Sequence[str] | None = None) -> None:
+    """The command line (see the module docstring).
+
+    :param argv: the arguments (``None``: ``sys.argv``).
+    """
+    args = parse_args(argv)
+    logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(name)s: %(message)s")
+    settings = settings_from_args(args)
+    if args.resume is not None and args.out is not None and args.out.resolve() != args.resume.resolve():
+        raise SystemExit(f"--out {args.out} and --resume {args.resume} differ: a resumed run writes where it was")
+    out = args.resume or args.out or Path("runs/mpcgps") / f"{settings.env}_seed{settings.seed}"
+    try:
+        outcome = train(
+            settings,
+            out,
+            args.budget_minutes,
+            max_iterations=args.max_iterations,
+            resume=args.resume is not None,
+            resources=Resources(args.threads, args.executor, args.workers),
+            verbose=args.verbose,
+        )
+    except ResumeError as e:
+        raise SystemExit(f"train_mpc_gps.py: {e}") from e
+    outcome.model.save(out / "model")
+    arguments = {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()}
+    summary = evaluate(outcome, settings, args.eval_seed, args.eval_episodes, arguments)
     (out / "evaluation.json").write_text(json.dumps(summary, indent=2))
     print(json.dumps({k: v for k, v in summary.items() if k != "episodes"}, indent=2))  # the script's output
 
