@@ -102,6 +102,14 @@ def cmd_list() -> int:
             f"iterations {budget.max_iterations}"
             + (f"; hidden units swept over {', '.join(map(str, s.hidden_sweep))}" if s.hidden_sweep else "")
         )
+        if s.per_env:
+            # The per-env departures (episode lengths, mostly), so that a listed suite says what its runs get.
+            own = [
+                f"{e.env_id} GPS horizon {s.gps_for(e.env_id).horizon}, "
+                f"evaluated over {s.evaluation_for(e.env_id).max_steps} steps"
+                for e in s.per_env
+            ]
+            _write(f"  {'':<12} per env: {'; '.join(own)}")
     _write("Algorithms:")
     for a in ALGORITHMS.values():
         _write(f"  {a.name:<12} [{a.family}] {a.description}")

@@ -3,12 +3,16 @@
 Every algorithm of the benchmark is judged by :func:`evaluate_predictor`: deterministic episodes of the
 policy from the same held-out reset seeds in a fresh stock env, reporting
 
-* ``return``: the stock gym return over at most ``max_steps`` (1000) steps, termination respected;
-* ``cost``: the GPS cost (``LocomotionCost.for_env``) of the first ``cost_horizon`` (500) steps: running
-  costs of steps ``0 .. H-1`` and the final cost of state ``H``. The physics is stepped on after a
-  termination (the unwrapped env's ``step``), as GPS judges whole trajectories;
+* ``return``: the stock gym return over at most ``max_steps`` (1000) steps, termination respected. The
+  unwrapped env is stepped, so gymnasium's time limit does not apply: ``max_steps`` is the stock episode
+  only where it is the env's own limit (Reacher's is 50 steps, Pusher's 100; see ``vs-ppo-model``);
+* ``cost``: the GPS cost (:func:`benchmark_cost`: the GPS classes' default cost, ``LocomotionCost.for_env``
+  on the locomotion envs, minus the stock reward on Reacher, Pusher and the pendulums) of the first
+  ``cost_horizon`` (500) steps: running costs of steps ``0 .. H-1`` and the final cost of state ``H``. The
+  physics is stepped on after a termination (the unwrapped env's ``step``), as GPS judges whole trajectories;
 * ``fall_rate``: the fraction of episodes in which the env's own health check failed (``is_healthy``, which
-  is what terminates Hopper and Walker2d) within ``max_steps`` steps; 0 for envs without one (Swimmer);
+  is what terminates Hopper and Walker2d) within ``max_steps`` steps; 0 for envs without one (Swimmer, and
+  the pendulums, whose health check is inline in their ``step``: their falls show as a short ``length``);
 * ``velocity``: the mean forward velocity the env reports (``info["x_velocity"]``) over the episode's
   steps before termination.
 
@@ -41,7 +45,8 @@ import numpy as np
 from stable_baselines3.common.base_class import BaseAlgorithm
 
 from sb3_gps.bench.config import EvalSettings
-from sb3_gps.costs.locomotion import LocomotionCost
+from sb3_gps.costs.base import BaseCost
+from sb3_gps.costs.stock import default_cost
 from sb3_gps.dynamics.base import Array
 from sb3_gps.evaluation import (
     StartStateEpisode,
@@ -56,6 +61,21 @@ logger = logging.getLogger(__name__)
 
 Predictor = Callable[[Array], Array]
 """Maps one observation to one action."""
+
+
+def benchmark_cost(env_id: str) -> BaseCost:
+    """The GPS cost the benchmark reports for ``env_id``: the cost a GPS class optimizes there by default
+    (:func:`sb3_gps.costs.stock.default_cost`), single-threaded.
+
+    That is ``LocomotionCost.for_env(env_id)`` on Swimmer, Hopper, Walker2d, HalfCheetah, Humanoid and the
+    thesis models, and minus the stock reward (:class:`~sb3_gps.costs.stock.StockRewardCost`) on Ant,
+    HumanoidStandup, InvertedPendulum, InvertedDoublePendulum, Pusher and Reacher, which have no locomotion cost.
+
+    :param env_id: the env id.
+    :return: the cost.
+    :raises ValueError: for an env that has no default cost.
+    """
+    return default_cost(env_id, n_threads=1)
 
 
 @dataclass(frozen=True)
@@ -107,7 +127,7 @@ class EvalSummary:
 def evaluate_episode(
     predict: Predictor,
     env: gym.Env[Any, Any],
-    cost: LocomotionCost,
+    cost: BaseCost,
     seed: int,
     settings: EvalSettings,
     start_state: Array | None = None,
@@ -129,7 +149,7 @@ def evaluate_episode(
 def _policy_episode(
     predict: Predictor,
     env: gym.Env[Any, Any],
-    cost: LocomotionCost,
+    cost: BaseCost,
     seed: int,
     settings: EvalSettings,
     start_state: Array | None = None,
@@ -167,7 +187,7 @@ def evaluate_predictor(
     """Evaluate a policy on the first ``n_episodes`` of ``settings.seeds`` (all of them by default).
 
     :param predict: the policy (deterministic).
-    :param env_id: a stock MuJoCo env id with a :meth:`LocomotionCost.for_env` default.
+    :param env_id: a MuJoCo env id with a :func:`benchmark_cost`.
     :param settings: seeds, episode length, cost horizon.
     :param n_episodes: how many seeds to use, or ``None`` for all.
     :return: the means and the episodes.
@@ -175,7 +195,7 @@ def evaluate_predictor(
     seeds = settings.seeds if n_episodes is None else settings.seeds[:n_episodes]
     env = gym.make(env_id)
     try:
-        cost = LocomotionCost.for_env(env_id)
+        cost = benchmark_cost(env_id)
         episodes = tuple(evaluate_episode(predict, env, cost, s, settings) for s in seeds)
     finally:
         env.close()
@@ -328,7 +348,7 @@ def evaluate_start_episodes(
         start[nq:],
         list(range(settings.training_start_noise_seed, settings.training_start_noise_seed + n)),
         horizon=settings.cost_horizon,
-        cost=LocomotionCost.for_env(env_id),
+        cost=benchmark_cost(env_id),
         max_steps=settings.max_steps,
     )
 
@@ -367,13 +387,13 @@ def sample_guiding_distribution(
     :param env_id: the env id.
     :param start_state: ``[qpos, qvel]`` of the training start.
     :param seeds: one reset seed per sample.
-    :return: the samples, costed with ``LocomotionCost.for_env(env_id)``.
+    :return: the samples, costed with :func:`benchmark_cost`.
     :raises ValueError: for no seeds.
     """
     if len(seeds) == 0:
         raise ValueError("seeds is empty: give one seed per guiding sample")
     T = controller.horizon
-    cost = LocomotionCost.for_env(env_id)
+    cost = benchmark_cost(env_id)
     env = gym.make(env_id)
     episodes = []
     try:
@@ -396,7 +416,7 @@ class InitialExample:
     classes' recentring, the DDP controller's noise-free mean trajectory).
 
     :param horizon: its steps.
-    :param cost: its total GPS cost (``LocomotionCost.for_env``), as the policy's samples are costed.
+    :param cost: its total GPS cost (:func:`benchmark_cost`), as the policy's samples are costed.
     :param torque: per step, the mean ``|torque|`` over the actuators (``U_ref`` clipped to the action space
         times the actuators' gear) ``[horizon]``.
     """
@@ -422,7 +442,7 @@ class InitialExample:
         T = controller.horizon
         X, U = controller.X_ref[: T + 1], controller.U_ref
         with np.errstate(all="ignore"):
-            c = float(np.sum(LocomotionCost.for_env(env_id).value(X, U)))
+            c = float(np.sum(benchmark_cost(env_id).value(X, U)))
         torque = np.mean(np.abs(np.clip(U, low, high) * gear), axis=-1)
         return cls(horizon=int(T), cost=c if np.isfinite(c) else float("inf"), torque=tuple(float(v) for v in torque))
 

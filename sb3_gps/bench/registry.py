@@ -91,6 +91,23 @@ class ThesisBar:
 
 
 @dataclass(frozen=True)
+class EnvSettings:
+    """One env's settings where they differ from its suite's (:attr:`Suite.per_env`): Reacher's 50-step and
+    Pusher's 100-step episodes beside the pendulums' 1000 in one suite, for instance.
+
+    :param env_id: the env.
+    :param gps: the GPS constructor settings of the env's runs in place of :attr:`Suite.gps`, or ``None`` for
+        the suite's.
+    :param evaluation: the evaluation settings of the env's runs in place of :attr:`Suite.evaluation`, or
+        ``None`` for the suite's.
+    """
+
+    env_id: str
+    gps: GPSSettings | None = None
+    evaluation: EvalSettings | None = None
+
+
+@dataclass(frozen=True)
 class Suite:
     """A registered benchmark suite: the runs are ``envs x algos x seeds``.
 
@@ -106,6 +123,10 @@ class Suite:
         (``gps.hidden = (h,)``, label suffix ``-hH``); empty (default) for no sweep.
     :param bars: the pass marks its runs are checked against in the report (:class:`ThesisBar`); empty
         (default) for none.
+    :param per_env: settings of single envs that replace ``gps`` or ``evaluation`` for that env's runs
+        (:class:`EnvSettings`, at most one per env); empty (default) for the suite's everywhere. The
+        hidden-unit sweep applies on top of an env's own GPS settings.
+    :raises ValueError: if ``per_env`` names an env twice.
     """
 
     name: str
@@ -118,6 +139,31 @@ class Suite:
     gps: GPSSettings = field(default_factory=GPSSettings)
     hidden_sweep: tuple[int, ...] = ()
     bars: tuple[ThesisBar, ...] = ()
+    per_env: tuple[EnvSettings, ...] = ()
+
+    def __post_init__(self) -> None:
+        ids = [e.env_id for e in self.per_env]
+        if len(set(ids)) != len(ids):
+            raise ValueError(f"suite {self.name!r}: per_env names an env more than once: {ids}")
+
+    def _override(self, env_id: str) -> EnvSettings | None:
+        return next((e for e in self.per_env if e.env_id == env_id), None)
+
+    def gps_for(self, env_id: str) -> GPSSettings:
+        """The GPS settings of ``env_id``'s runs: its :attr:`per_env` entry's, else :attr:`gps`.
+
+        :param env_id: the env.
+        """
+        o = self._override(env_id)
+        return self.gps if o is None or o.gps is None else o.gps
+
+    def evaluation_for(self, env_id: str) -> EvalSettings:
+        """The evaluation settings of ``env_id``'s runs: its :attr:`per_env` entry's, else :attr:`evaluation`.
+
+        :param env_id: the env.
+        """
+        o = self._override(env_id)
+        return self.evaluation if o is None or o.evaluation is None else o.evaluation
 
 
 ALGORITHMS: dict[str, AlgoSpec] = {}
@@ -460,6 +506,69 @@ register_suite(
         algos=(*GPS_ALGOS, "mpcgps", "ppo", "sac", "a2c", "pg"),
         seeds=1,
         budget=Budget(wall_minutes=None, sim_steps=VS_PPO_SIM_STEPS),
+    )
+)
+
+MODEL_ENVS = ("Reacher-v5", "InvertedPendulum-v5", "InvertedDoublePendulum-v5", "Pusher-v5")
+"""The envs of the head-to-head where the model should win (issue 36): short episodes from reset states that
+differ in what matters (Reacher's target and Pusher's object and goal are drawn at every reset; the pendulums
+start near their unstable upright equilibrium) and exactly known MuJoCo dynamics. Reacher's and Pusher's stock
+rewards are smooth distance and control terms; the pendulums' is an alive bonus, whose cost
+(:class:`~sb3_gps.costs.stock.StockRewardCost`) has no gradient inside the healthy range but its barrier's."""
+MODEL_ENV_SETTINGS = (
+    # The stock episodes (gymnasium's TimeLimit): Reacher 50 steps, Pusher 100. MPCGuidedGPS' labelled
+    # episodes run `horizon` steps on the unwrapped env, and the benchmark's evaluation steps the unwrapped
+    # env up to `max_steps` (sb3_gps.evaluation.rollout_in_env), so neither would stop at the TimeLimit: both
+    # are set to the stock episode here, so that training covers the states of the stock episode and the
+    # "stock return" is the return of that episode. The pendulums keep the defaults (1000-step episodes,
+    # MPCGuidedGPS' own default horizon; the GPS cost over the first 500 steps).
+    EnvSettings("Reacher-v5", gps=GPSSettings(horizon=50), evaluation=EvalSettings(max_steps=50, cost_horizon=50)),
+    EnvSettings("Pusher-v5", gps=GPSSettings(horizon=100), evaluation=EvalSettings(max_steps=100, cost_horizon=100)),
+    EnvSettings("InvertedPendulum-v5", gps=GPSSettings(horizon=1000)),
+    EnvSettings("InvertedDoublePendulum-v5", gps=GPSSettings(horizon=1000)),
+)
+"""Per-env settings of ``vs-ppo-model`` and ``vs-ppo-model-sim``: each env's GPS horizon and evaluated episode
+are its stock episode."""
+MODEL_ALGOS = ("mpcgps", "ppo", "sac", "a2c")
+"""``vs-ppo-model``'s algorithms. The GPS class is MPCGuidedGPS on all four envs: their reset distributions
+matter (a new target or goal and object position at every reset, or a random start near an unstable
+equilibrium), and its replanning teacher labels the states the policy actually visits from any reset, while
+the fixed guiding distributions of ConstrainedGPS, VariationalGPS and ISGPS cover only their few training
+conditions' neighbourhoods.
+
+Measured when the suite was added (2026-12-24, reset seeds 1000-1001, the class' default ``TeacherSettings``,
+exploration noise 0.05): under the default cost the teacher alone scored -3.3 and -3.7 on Reacher (zero
+actions: -11.8, -11.0) and -35.3 on Pusher (zero actions: -54.6), but dropped InvertedPendulum's pole after 10
+and 14 steps and InvertedDoublePendulum's after 11 and 12 (zero actions: 27 and 22 steps, 11 and 11), while
+the same teacher on InvertedPendulum with a quadratic cost (as in ``tests/test_mpc_guided.py``) balanced it for
+all 1000 steps."""
+
+register_suite(
+    Suite(
+        name="vs-ppo-model",
+        description="MPCGuidedGPS vs SB3 PPO, SAC, A2C (rl-zoo3) where the model should win: Reacher, Pusher and "
+        "the inverted pendulums, equal wall-clock budget (15 min a run)",
+        envs=MODEL_ENVS,
+        algos=MODEL_ALGOS,
+        seeds=2,
+        budget=Budget(wall_minutes=15.0),
+        per_env=MODEL_ENV_SETTINGS,
+    )
+)
+VS_PPO_MODEL_SIM_STEPS = 5_000_000
+"""Simulated-step budget of ``vs-ppo-model-sim``. Provisional: scaled from ``vs-ppo``'s MPCGuidedGPS on
+Swimmer-v5, which simulated 13.3 M steps in its 46 minutes (about 4.3 M in 15), for want of a measurement on
+these envs. Set it from the ``sim_steps`` the ``vs-ppo-model`` MPCGuidedGPS runs report once they exist."""
+register_suite(
+    Suite(
+        name="vs-ppo-model-sim",
+        description=f"as vs-ppo-model at an equal simulated-step budget ({VS_PPO_MODEL_SIM_STEPS:.0e} simulated "
+        "steps a run)",
+        envs=MODEL_ENVS,
+        algos=MODEL_ALGOS,
+        seeds=2,
+        budget=Budget(wall_minutes=None, sim_steps=VS_PPO_MODEL_SIM_STEPS),
+        per_env=MODEL_ENV_SETTINGS,
     )
 )
 

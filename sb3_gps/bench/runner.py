@@ -31,7 +31,7 @@ import numpy as np
 from stable_baselines3.common.base_class import BaseAlgorithm
 from stable_baselines3.common.callbacks import BaseCallback
 
-from sb3_gps.bench.config import Budget, RunSpec
+from sb3_gps.bench.config import Budget, GPSSettings, RunSpec
 from sb3_gps.bench.evaluation import (
     InitialExample,
     StartSamples,
@@ -112,7 +112,9 @@ def plan_runs(
     progress: bool = False,
     plan_cache: bool = True,
 ) -> list[RunSpec]:
-    """The runs of a suite, in order env, algo, sweep point (``Suite.hidden_sweep``), seed.
+    """The runs of a suite, in order env, algo, sweep point (``Suite.hidden_sweep``), seed; each env's runs get
+    its GPS and evaluation settings (:meth:`~sb3_gps.bench.registry.Suite.gps_for`,
+    :meth:`~sb3_gps.bench.registry.Suite.evaluation_for`).
 
     :param suite: the suite.
     :param out: the benchmark's root directory.
@@ -139,8 +141,12 @@ def plan_runs(
             budget.max_iterations,
             ", ".join(tiny),
         )
-    # The sweep axis: one (settings, label suffix) per point, or the suite's settings alone.
-    points = [(replace(suite.gps, hidden=(h,)), f"h{h}") for h in suite.hidden_sweep] or [(suite.gps, "")]
+
+    def points(env: str) -> list[tuple[GPSSettings, str]]:
+        """The sweep axis: one (settings, label suffix) per point, or the env's settings alone."""
+        gps = suite.gps_for(env)
+        return [(replace(gps, hidden=(h,)), f"h{h}") for h in suite.hidden_sweep] or [(gps, "")]
+
     return [
         RunSpec(
             suite=suite.name,
@@ -148,7 +154,7 @@ def plan_runs(
             algo=algo,
             seed=seed,
             budget=budget,
-            evaluation=suite.evaluation,
+            evaluation=suite.evaluation_for(env),
             gps=gps,
             train_on_gps_cost=train_on_gps_cost and ALGORITHMS[algo].family == "sb3",
             out=Path(out),
@@ -158,7 +164,7 @@ def plan_runs(
         )
         for env in (tuple(envs) if envs else suite.envs)
         for algo in algos
-        for gps, variant in points
+        for gps, variant in points(env)
         for seed in range(suite.seeds if seeds is None else seeds)
     ]
 

@@ -7,7 +7,7 @@ from typing import Any, SupportsFloat
 import gymnasium as gym
 import numpy as np
 
-from sb3_gps.costs.locomotion import LocomotionCost
+from sb3_gps.costs.stock import default_cost
 from sb3_gps.dynamics.base import Array
 
 
@@ -19,12 +19,13 @@ def _state(env: gym.Env[Any, Any]) -> Array:
 class GPSCostReward(gym.Wrapper[Any, Any, Any, Any]):
     """Replace the stock reward by ``-l(x_t, u_t)``, the GPS running cost of the step (``--train-on-gps-cost``).
 
-    ``l`` is the running cost of ``LocomotionCost.for_env(env id)`` at the state before the step and the
-    (clipped) action, so a model-free method trained on it optimizes the objective GPS optimizes (without
-    the final-state term, which has no step of its own). The stock reward is kept in ``info["stock_reward"]``;
+    ``l`` is the running cost of the env's default GPS cost (:func:`sb3_gps.costs.stock.default_cost`: the
+    locomotion cost, or minus the stock reward on Reacher, Pusher and the pendulums) at the state before the
+    step and the (clipped) action, so a model-free method trained on it optimizes the objective GPS optimizes
+    (without the final-state term, which has no step of its own). The stock reward is kept in ``info["stock_reward"]``;
     the benchmark puts this wrapper outside SB3's ``Monitor``, so ``rollout/ep_rew_mean`` stays the stock return.
 
-    :param env: a stock MuJoCo locomotion env with a ``LocomotionCost.for_env`` default.
+    :param env: a MuJoCo env with a default GPS cost.
     :raises ValueError: if the env has no registered id.
     """
 
@@ -33,7 +34,7 @@ class GPSCostReward(gym.Wrapper[Any, Any, Any, Any]):
         spec = env.unwrapped.spec
         if spec is None:
             raise ValueError("GPSCostReward needs a registered env (spec.id)")
-        self.cost = LocomotionCost.for_env(spec.id)
+        self.cost = default_cost(spec.id, n_threads=1)
         self._x: Array | None = None
 
     def reset(self, **kwargs: Any) -> tuple[Any, dict[str, Any]]:
