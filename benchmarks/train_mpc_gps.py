@@ -31,6 +31,23 @@ continue where the checkpoint left them. The settings that shape training must m
 clear error names any that differ); ``--budget-minutes``, ``--max-iterations``, ``--threads``,
 ``--executor``, ``--workers``, ``--verbose`` and the evaluation's settings may change.
 
+TensorBoard. Beside SB3's own run (``tb/mpcgps_1``), the run writes the benchmark CLI's shared evaluation
+curves (:class:`sb3_gps.bench.callbacks.EvalWriters`): ``eval/return``, ``eval/fall_rate``, ``eval/velocity``
+and ``time/env_steps``, ``time/sim_steps``, ``time/wall_s``, ``time/iteration``, in ``tb/<axis>/`` against
+each of the axes ``env_steps``, ``sim_steps``, ``wall_s``, ``iteration``, so that ``tensorboard --logdir``
+over this folder and a benchmark run's overlays them (run filter ``sim_steps$``, ``wall_s$``, ...). A point
+is KeepBestPolicy's evaluation after a phase (the deterministic policy on seeds 2000-2004, 1000 steps,
+termination respected: the CSV's ``best/eval_return``, ``best/eval_fall_rate``, ``best/eval_velocity``, at
+its ``env_steps``, ``sim_steps``, ``wall_s``, ``iteration``); those episodes end at termination, so the GPS
+cost (which the benchmark sums over 500 steps stepping on) is not measured and ``eval/cost`` is written only
+for the final evaluation (``evaluation.json``'s benchmark evaluation on ``--eval-seed ..``, one more point
+at the final counters, as a benchmark run's). The benchmark's periodic evaluations use its held-out seeds
+1000-1002 instead: the same measures, other starts. Each session first rebuilds the axis folders from the
+checkpoint's rows, so a resumed run shows every iteration once. ``--export-tensorboard DIR`` only rebuilds
+them from ``DIR``'s ``iterations.csv`` and ``evaluation.json`` (idempotent): for a run trained before this
+version, whose rows lack the counters and the fall rate and velocity, the counters come from SB3's events
+(iteration 0 then has no ``sim_steps`` point: SB3 did not log it), and only ``eval/return`` is written.
+
 Run: ``OPENBLAS_NUM_THREADS=1 .venv/bin/python benchmarks/train_mpc_gps.py --env Hopper-v5 --seed 0``,
 continued after an interruption by the same command with ``--resume runs/mpcgps/Hopper-v5_seed0``.
 Writes ``model.zip``, ``evaluation.json``, ``iterations.csv``, ``checkpoint.zip`` and TensorBoard logs to
@@ -46,7 +63,6 @@ import io
 import json
 import logging
 import os
-import random
 import time
 import zipfile
 from collections.abc import Callable, Sequence
@@ -58,8 +74,11 @@ import numpy as np
 import torch as th
 from stable_baselines3.common.callbacks import BaseCallback
 
+from sb3_gps.bench.checkpoint import RestoreRandomStates, capture_random_states
+
 if TYPE_CHECKING:
     from sb3_gps import MPCGuidedGPS
+    from sb3_gps.bench.callbacks import EvalWriters
     from sb3_gps.callbacks import KeepBestPolicy
 
 CHECKPOINT_FILE = "checkpoint.zip"
@@ -91,6 +110,14 @@ CSV_KEYS = (
     "time/policy_eval_s",
 )
 """The logged values copied into each CSV row."""
+EVAL_COLUMNS = {
+    "best/eval_return": "eval/return",
+    "best/eval_fall_rate": "eval/fall_rate",
+    "best/eval_velocity": "eval/velocity",
+}
+"""CSV column of KeepBestPolicy's held-out evaluation -> the benchmark's shared TensorBoard tag."""
+INTEGER_COLUMNS = ("iteration", "env_steps", "sim_steps")
+"""CSV columns of integers (the others are floats)."""
 
 
 class ResumeError(ValueError):
@@ -349,32 +376,6 @@ class RunCheckpoint:
         )
 
 
-def _to_json(value: Any) -> Any:
-    """A random state as JSON values: arrays become ``{"ndarray": list, "dtype": name}``, tuples lists."""
-    if isinstance(value, np.ndarray):
-        return {"ndarray": value.tolist(), "dtype": value.dtype.str}
-    if isinstance(value, dict):
-        return {k: _to_json(v) for k, v in value.items()}
-    if isinstance(value, list | tuple):
-        return [_to_json(v) for v in value]
-    if isinstance(value, np.integer):
-        return int(value)
-    if isinstance(value, np.floating):
-        return float(value)
-    return value
-
-
-def _from_json(value: Any) -> Any:
-    """Undo :func:`_to_json` (lists stay lists; callers turn them into the tuples their API needs)."""
-    if isinstance(value, dict):
-        if set(value) == {"ndarray", "dtype"}:
-            return np.asarray(value["ndarray"], dtype=np.dtype(value["dtype"]))
-        return {k: _from_json(v) for k, v in value.items()}
-    if isinstance(value, list):
-        return [_from_json(v) for v in value]
-    return value
-
-
 def simulated_steps(model: MPCGuidedGPS) -> int:
     """The model's count of simulated env transitions (``time/sim_steps``).
 
@@ -385,46 +386,144 @@ def simulated_steps(model: MPCGuidedGPS) -> int:
     return int(model.dynamics.simulated_steps)
 
 
-def _generators(model: MPCGuidedGPS) -> dict[str, np.random.Generator]:
-    """The numpy generators a run draws from, by name: the algorithm's (mixing and exploration noise), the
-    env's (reset noise; every episode reseeds it, but SB3 and gymnasium draw from it too) and the action
-    space's (SB3 seeds it)."""
-    if model.dynamics is None:
-        raise RuntimeError("the model has no dynamics (loaded without an env)")
-    return {
-        "algorithm": model.rng,
-        "env": model.dynamics.env.unwrapped.np_random,
-        "action_space": model.action_space.np_random,
+# ---------------------------------------------------------------------------------------------- TensorBoard
+Counters = dict[int, tuple[int, int | None]]
+"""Iteration -> (sample env steps, simulated steps or ``None``)."""
+
+
+def sb3_counters(tb_dir: Path) -> Counters:
+    """The counters of each iteration as SB3's logger recorded them in the run's own TensorBoard run
+    (``tb_dir/mpcgps_*``): for the CSV rows of runs that did not record ``env_steps`` and ``sim_steps``.
+
+    The logger dumps every iteration at ``step = num_timesteps``: ``gps/iteration`` names the iteration
+    of each dump, ``time/initialization_s`` marks the initialization's (iteration 0), ``time/sim_steps`` is
+    the simulated-step count (a float32 there: exact below 2**24, within a few steps above; the
+    initialization does not log it, so iteration 0 has none).
+
+    :param tb_dir: the run's ``tb/`` folder.
+    :return: the counters of every iteration found (empty without an SB3 run).
+    """
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    counters: Counters = {}
+    for run in sorted(tb_dir.glob(f"{TB_RUN_NAME}_*")):
+        events = EventAccumulator(str(run), size_guidance={"scalars": 0})  # 0: keep every event
+        events.Reload()
+        tags = set(events.Tags()["scalars"])
+        sim = (
+            {e.step: int(round(e.value)) for e in events.Scalars("time/sim_steps")} if "time/sim_steps" in tags else {}
+        )
+        positions = (
+            [(e.step, int(round(e.value))) for e in events.Scalars("gps/iteration")] if "gps/iteration" in tags else []
+        )
+        if "time/initialization_s" in tags:
+            positions += [(e.step, 0) for e in events.Scalars("time/initialization_s")]
+        for step, iteration in positions:
+            counters[iteration] = (int(step), sim.get(step))  # a later session's dump of an iteration wins
+    return counters
+
+
+def write_eval_point(writers: EvalWriters, row: dict[str, Any], counters: Counters) -> bool:
+    """Write one CSV row's held-out evaluation on the shared evaluation curves: ``eval/return`` (and
+    ``eval/fall_rate``, ``eval/velocity`` where the row has them) and ``time/*``, against each axis whose
+    position the row (or ``counters``, for rows without ``env_steps``) knows. The GPS cost is not measured
+    on these episodes (they end at termination; the benchmark's cost steps on), so ``eval/cost`` is left out.
+
+    :param writers: the run's writers.
+    :param row: a CSV row.
+    :param counters: counters for rows that lack them (:func:`sb3_counters`).
+    :return: whether the row had an evaluation to write.
+    """
+    values = {tag: float(row[column]) for column, tag in EVAL_COLUMNS.items() if row.get(column) is not None}
+    if "eval/return" not in values:
+        return False
+    iteration = int(row["iteration"])
+    env, sim = row.get("env_steps"), row.get("sim_steps")
+    if env is None and iteration in counters:
+        env, sim = counters[iteration]
+    axes: dict[str, float] = {"wall_s": float(row["wall_s"]), "iteration": iteration}
+    if env is not None:
+        axes["env_steps"] = values["time/env_steps"] = int(env)
+    if sim is not None:
+        axes["sim_steps"] = values["time/sim_steps"] = int(sim)
+    values["time/wall_s"], values["time/iteration"] = float(row["wall_s"]), iteration
+    writers.write_scalars(axes, values)
+    return True
+
+
+def write_final_point(writers: EvalWriters, summary: dict[str, Any]) -> None:
+    """Write the final evaluation of ``evaluation.json`` (the kept policy on the held-out seeds, the
+    benchmark's evaluation: the same tags as a benchmark run's final point, ``eval/cost`` included) at the
+    run's final counters.
+
+    :param writers: the run's writers.
+    :param summary: ``evaluation.json``'s object.
+    """
+    bench = summary["benchmark"]
+    values = {
+        f"eval/{tag}": float(bench[key])
+        for tag, key in (("return", "ret"), ("cost", "cost"), ("fall_rate", "fall_rate"), ("velocity", "velocity"))
     }
+    axes: dict[str, float] = {"wall_s": float(summary["train_seconds"]), "iteration": int(summary["iterations"])}
+    axes["env_steps"] = values["time/env_steps"] = int(summary["num_timesteps"])
+    if summary.get("sim_steps") is not None:
+        axes["sim_steps"] = values["time/sim_steps"] = int(summary["sim_steps"])
+    values["time/wall_s"], values["time/iteration"] = axes["wall_s"], axes["iteration"]
+    writers.write_scalars(axes, values)
 
 
-def capture_random_states(model: MPCGuidedGPS) -> tuple[dict[str, Any], bytes]:
-    """Every random state the run's next iteration could read.
+def rebuild_eval_curves(
+    out: Path, rows: Sequence[dict[str, Any]], summary: dict[str, Any] | None = None
+) -> EvalWriters:
+    """Delete the run's evaluation curves (``out/tb/<axis>/``) and write them again from its rows (and its
+    final evaluation): the same points however many sessions wrote them.
 
-    :param model: the model being trained.
-    :return: the numpy generators', numpy's global and Python's states as JSON values, and torch's state.
+    :param out: the run's output folder.
+    :param rows: its CSV rows.
+    :param summary: ``evaluation.json``'s object, or ``None`` (a run still training).
+    :return: the writers, open (close them).
     """
-    states = {name: _to_json(gen.bit_generator.state) for name, gen in _generators(model).items()}
-    # The legacy global generator: SB3's set_random_seed seeds it, and libraries may draw from it.
-    states["numpy_global"] = _to_json(np.random.get_state())  # noqa: NPY002
-    states["python"] = _to_json(random.getstate())
-    return states, th.get_rng_state().numpy().tobytes()
+    from sb3_gps.bench.callbacks import EvalWriters
+
+    counters = sb3_counters(out / "tb") if any(r.get("env_steps") is None for r in rows) else {}
+    writers = EvalWriters(out / "tb", rebuild=True)
+    for row in rows:
+        write_eval_point(writers, row, counters)
+    if summary is not None:
+        write_final_point(writers, summary)
+    return writers
 
 
-def restore_random_states(model: MPCGuidedGPS, states: dict[str, Any], torch_state: bytes) -> None:
-    """Set every random state :func:`capture_random_states` captured.
+def read_rows(path: Path) -> list[dict[str, Any]]:
+    """The rows of ``iterations.csv`` as numbers (an empty cell: no such value in that row).
 
-    :param model: the loaded model.
-    :param states: the JSON states.
-    :param torch_state: torch's state.
+    :param path: the CSV.
+    :return: the rows.
     """
-    for name, gen in _generators(model).items():
-        gen.bit_generator.state = _from_json(states[name])
-    kind, keys, pos, has_gauss, cached = _from_json(states["numpy_global"])
-    np.random.set_state((kind, keys, pos, has_gauss, cached))  # noqa: NPY002
-    version, internal, gauss_next = states["python"]
-    random.setstate((version, tuple(internal), gauss_next))
-    th.set_rng_state(th.frombuffer(bytearray(torch_state), dtype=th.uint8).clone())
+    with open(path, newline="") as f:
+        rows = list(csv.DictReader(f))
+    return [
+        {k: (int(float(v)) if k in INTEGER_COLUMNS else float(v)) for k, v in row.items() if v not in ("", None)}
+        for row in rows
+    ]
+
+
+def export_tensorboard(out: Path) -> int:
+    """Rebuild the evaluation curves of the run in ``out`` from ``iterations.csv`` (and ``evaluation.json``
+    if the run has finished); idempotent, for runs written before the curves existed.
+
+    :param out: the run's output folder.
+    :return: the points written (rows with an evaluation, plus the final evaluation).
+    :raises FileNotFoundError: without ``out/iterations.csv``.
+    """
+    path = out / "iterations.csv"
+    if not path.is_file():
+        raise FileNotFoundError(f"{path} does not exist: not a run of this script")
+    rows = read_rows(path)
+    summary_path = out / "evaluation.json"
+    summary = json.loads(summary_path.read_text()) if summary_path.is_file() else None
+    rebuild_eval_curves(out, rows, summary).close()
+    return sum(r.get("best/eval_return") is not None for r in rows) + (summary is not None)
 
 
 # ---------------------------------------------------------------------------------------------- the callback
@@ -443,6 +542,9 @@ class IterationLog(BaseCallback):
     :param rows: the CSV rows of earlier sessions.
     :param keep_best: KeepBestPolicy's state after earlier sessions (with their best policy), or a fresh one.
     :param clock: the wall clock in seconds (a monotonic one; tests may pass a fake).
+    :param tensorboard: write the benchmark's shared evaluation curves (``eval/*``, ``time/*`` against the four
+        axes of :class:`~sb3_gps.bench.callbacks.EvalWriters`, in ``out/tb/<axis>/``): rebuilt from ``rows``
+        first, then one point per phase. Call :meth:`close` at the end.
     """
 
     def __init__(
@@ -456,8 +558,11 @@ class IterationLog(BaseCallback):
         rows: Sequence[dict[str, Any]] = (),
         keep_best: KeepBestState | None = None,
         clock: Callable[[], float] = time.perf_counter,
+        tensorboard: bool = True,
     ) -> None:
         super().__init__()
+        # Rebuilt, not appended to: points an earlier session wrote after its last checkpoint must go.
+        self.writers = rebuild_eval_curves(out, rows) if tensorboard else None
         self.csv_path = out / "iterations.csv"
         self.checkpoint_path = out / CHECKPOINT_FILE
         self.settings = settings
@@ -473,6 +578,12 @@ class IterationLog(BaseCallback):
         self.last = self.start
         self.continue_after_phase: bool | None = None
         self.write_csv()
+
+    def close(self) -> None:
+        """Close the TensorBoard writers of the evaluation curves."""
+        if self.writers is not None:
+            self.writers.close()
+            self.writers = None
 
     def spent_s(self, now: float) -> float:
         """The budget spent by the run at clock reading ``now`` (earlier sessions included).
@@ -521,6 +632,14 @@ class IterationLog(BaseCallback):
         for key in CSV_KEYS:
             if key in logged:
                 row[key] = round(float(logged[key]), 4)
+        # The counters of the shared evaluation curves' axes, and KeepBestPolicy's fall rate and velocity of the
+        # same held-out episodes as best/eval_return (the eval/* tags of EvalWriters).
+        row["env_steps"] = int(model.num_timesteps)
+        row["sim_steps"] = simulated_steps(model)  # type: ignore[arg-type]
+        held_out = self.keep.last_evaluation
+        if held_out is not None and held_out.position == row["iteration"]:
+            row["best/eval_fall_rate"] = round(held_out.fall_rate, 4)
+            row["best/eval_velocity"] = round(held_out.velocity, 4)
         self.rows.append(row)
         self.write_csv()
         self.keep_best.follow(self.keep, row["iteration"], model.policy)
@@ -532,6 +651,9 @@ class IterationLog(BaseCallback):
             # would start from, which never logs them again.
             model.logger.dump(step=model.num_timesteps)
         self.write_checkpoint()
+        if self.writers is not None:
+            # After the checkpoint: a point is on the curves only once a resume would keep its iteration.
+            write_eval_point(self.writers, row, {})
         self.last = now
 
     def write_csv(self) -> None:
@@ -564,26 +686,6 @@ class IterationLog(BaseCallback):
             keep_best=dataclasses.replace(self.keep_best, evaluations=list(self.keep_best.evaluations)),
             iteration=int(model.iteration),
         ).write(self.checkpoint_path)
-
-
-class RestoreRandomStates(BaseCallback):
-    """Set a checkpoint's random states when a resumed ``learn`` starts (after SB3's setup, which reseeds
-    and resets the env).
-
-    :param states: the numpy generators', numpy's global and Python's states.
-    :param torch_state: torch's state.
-    """
-
-    def __init__(self, states: dict[str, Any], torch_state: bytes) -> None:
-        super().__init__()
-        self.states = states
-        self.torch_state = torch_state
-
-    def _on_training_start(self) -> None:
-        restore_random_states(self.model, self.states, self.torch_state)  # type: ignore[arg-type]
-
-    def _on_step(self) -> bool:
-        return True
 
 
 # ---------------------------------------------------------------------------------------------- training
@@ -762,6 +864,7 @@ def train(
             )
     finally:
         model.close_executor()  # its workers, if any: evaluation does not label
+        log.close()
     best = log.keep_best.best_state_dict()
     if best is not None:
         model.policy.load_state_dict(best)  # as KeepBestPolicy restores it at the end of training
@@ -850,6 +953,14 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     p.add_argument("--out", type=Path, default=None)
     p.add_argument("--resume", type=Path, default=None, metavar="DIR", help="continue the run in DIR")
     p.add_argument("--verbose", type=int, default=1, help="SB3's verbosity")
+    p.add_argument(
+        "--export-tensorboard",
+        type=Path,
+        default=None,
+        metavar="DIR",
+        help="only rebuild DIR/tb/<axis>/ (the shared eval/* and time/* curves) from DIR's iterations.csv and "
+        "evaluation.json, then exit",
+    )
     return p.parse_args(argv)
 
 
@@ -871,6 +982,11 @@ def main(argv: Sequence[str] | None = None) -> None:
     """
     args = parse_args(argv)
     logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(name)s: %(message)s")
+    if args.export_tensorboard is not None:
+        points = export_tensorboard(args.export_tensorboard)
+        axes = "{env_steps,sim_steps,wall_s,iteration}"
+        print(f"wrote {points} evaluation points to {args.export_tensorboard / 'tb'}/{axes}")  # the script's output
+        return
     settings = settings_from_args(args)
     if args.resume is not None and args.out is not None and args.out.resolve() != args.resume.resolve():
         raise SystemExit(f"--out {args.out} and --resume {args.resume} differ: a resumed run writes where it was")
@@ -891,6 +1007,7 @@ def main(argv: Sequence[str] | None = None) -> None:
     arguments = {k: (str(v) if isinstance(v, Path) else v) for k, v in vars(args).items()}
     summary = evaluate(outcome, settings, args.eval_seed, args.eval_episodes, arguments)
     (out / "evaluation.json").write_text(json.dumps(summary, indent=2))
+    export_tensorboard(out)  # the curves again, with the final evaluation's point
     print(json.dumps({k: v for k, v in summary.items() if k != "episodes"}, indent=2))  # the script's output
 
 

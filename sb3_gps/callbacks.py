@@ -6,13 +6,14 @@ import copy
 import logging
 import time
 from collections.abc import Sequence
+from dataclasses import dataclass
 from pathlib import Path
 
 import numpy as np
 import torch as th
 from stable_baselines3.common.callbacks import BaseCallback
 
-from sb3_gps.evaluation import deterministic_predictor, evaluate_policy_episodes
+from sb3_gps.evaluation import PolicyEpisode, deterministic_predictor, evaluate_policy_episodes
 
 logger = logging.getLogger(__name__)
 
@@ -41,6 +42,34 @@ class StopTrainingOnIterations(BaseCallback):
     def _on_step(self) -> bool:
         iteration = int(getattr(self.model, "iteration", 0))
         return iteration < self.max_iterations
+
+
+@dataclass(frozen=True)
+class HeldOutEvaluation:
+    """One evaluation of :class:`KeepBestPolicy`: its episodes and their means.
+
+    :param position: where training was (GPS iteration, or SB3 ``num_timesteps``).
+    :param episodes: one episode per held-out seed.
+    """
+
+    position: int
+    episodes: tuple[PolicyEpisode, ...]
+
+    @property
+    def ret(self) -> float:
+        """The mean stock return (the score that selects the best policy)."""
+        return float(np.mean([e.total_reward for e in self.episodes]))
+
+    @property
+    def fall_rate(self) -> float:
+        """The fraction of episodes in which the env's health check failed before the episode ended (as
+        :func:`sb3_gps.bench.evaluation.episode_result` counts a fall; 0 for envs without a health check)."""
+        return float(np.mean([e.healthy_steps < e.length for e in self.episodes]))
+
+    @property
+    def velocity(self) -> float:
+        """The mean over episodes of the mean reported forward velocity before termination."""
+        return float(np.mean([e.mean_velocity for e in self.episodes]))
 
 
 class KeepBestPolicy(BaseCallback):
@@ -94,6 +123,8 @@ class KeepBestPolicy(BaseCallback):
         self.best_iteration = -1
         #: ``(position, mean held-out return)`` of every evaluation.
         self.evaluations: list[tuple[int, float]] = []
+        #: The latest evaluation's episodes (their fall rate and velocity too), or ``None`` before the first.
+        self.last_evaluation: HeldOutEvaluation | None = None
         self._best_state: dict[str, th.Tensor] | None = None
         self._best_obs_rms: object | None = None
 
@@ -118,11 +149,14 @@ class KeepBestPolicy(BaseCallback):
     def _evaluate(self) -> None:
         model = self.model
         # Through the model's VecNormalize statistics, if any: the policy is judged on what it was trained on.
+        # horizon=max_steps: the velocity over the whole episode, as the benchmark's evaluation reports it (the
+        # horizon changes neither the episodes nor their returns).
         episodes = evaluate_policy_episodes(
-            deterministic_predictor(model), self.env_id, self.seeds, max_steps=self.max_steps
+            deterministic_predictor(model), self.env_id, self.seeds, horizon=self.max_steps, max_steps=self.max_steps
         )
         score = float(np.mean([ep.total_reward for ep in episodes]))
         iteration = self._position()
+        self.last_evaluation = HeldOutEvaluation(iteration, tuple(episodes))
         self.evaluations.append((iteration, score))
         self.logger.record("best/eval_return", score)
         if score > self.best_return:

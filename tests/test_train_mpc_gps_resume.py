@@ -33,6 +33,7 @@ import torch as th
 from stable_baselines3.common.callbacks import BaseCallback
 
 from sb3_gps import MPCGuidedGPS
+from sb3_gps.bench import checkpoint as checkpoint_module
 
 ROOT = Path(__file__).resolve().parents[1]
 SCRIPT = ROOT / "benchmarks" / "train_mpc_gps.py"
@@ -121,7 +122,7 @@ class DrawFromEveryGenerator(BaseCallback):
     a resumed session matches the uninterrupted one only if the checkpoint restores them all."""
 
     def _on_rollout_start(self) -> None:
-        for generator in script._generators(self.model).values():
+        for generator in checkpoint_module.generators(self.model).values():
             generator.random()
         np.random.random()  # noqa: NPY002
         random.random()
@@ -216,11 +217,27 @@ def tensorboard_scalars(out: Path, tag: str) -> list[tuple[int, float]]:
     """``(step, value)`` of every event of ``tag`` in the run's TensorBoard folder (all its event files)."""
     from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
 
-    runs = sorted(p.name for p in (out / "tb").iterdir())
+    runs = sorted(p.name for p in (out / "tb").glob(f"{script.TB_RUN_NAME}_*"))
     assert runs == [f"{script.TB_RUN_NAME}_1"], runs  # one run, continued, not a second one
     events = EventAccumulator(str(out / "tb" / runs[0]))
     events.Reload()
     return [(e.step, e.value) for e in events.Scalars(tag)]
+
+
+def eval_curves(out: Path) -> dict[tuple[str, str], list[tuple[int, float]]]:
+    """``(axis, tag) -> [(step, value)]`` of the shared evaluation curves (``tb/<axis>/``, every event file)."""
+    from tensorboard.backend.event_processing.event_accumulator import EventAccumulator
+
+    from sb3_gps.bench.callbacks import AXES
+
+    curves = {}
+    for axis in AXES:
+        assert len(list((out / "tb" / axis).iterdir())) == 1  # one event file: rebuilt, not appended to
+        events = EventAccumulator(str(out / "tb" / axis), size_guidance={"scalars": 0})
+        events.Reload()
+        for tag in events.Tags()["scalars"]:
+            curves[axis, tag] = [(e.step, e.value) for e in events.Scalars(tag)]
+    return curves
 
 
 @pytest.fixture(scope="module")
@@ -249,6 +266,8 @@ def test_a_stopped_run_resumes_bit_for_bit_and_its_budget_counts_across_sessions
     assert resumed.model.iteration == 3
     assert resumed.progress.spent_s == 100.0 and resumed.progress.sessions == 2
     assert_same_run(run_state(reference_out), run_state(tmp_path))
+    # The shared evaluation curves continue too (the fake clock makes even the wall-clock axis equal).
+    assert eval_curves(tmp_path) == eval_curves(reference_out)
     # The kept (best) policy, which train leaves in the model, too.
     assert_same_parameters(reference.model.policy.state_dict(), resumed.model.policy.state_dict())
     # The CSV continues (rows appended, none repeated); TensorBoard continues the same run.
@@ -285,6 +304,106 @@ def test_a_run_that_crashed_mid_iteration_loses_only_that_iteration(
     assert_same_parameters(reference.model.policy.state_dict(), resumed.model.policy.state_dict())
     for tag in ("gps/lambda", "gps/temperature", "gps/teacher_return", "best/eval_return"):
         assert tensorboard_scalars(tmp_path, tag) == tensorboard_scalars(reference_out, tag), tag
+    # No point twice: the resumed session rebuilt the curves from the checkpoint's rows.
+    assert eval_curves(tmp_path) == eval_curves(reference_out)
+
+
+def test_the_run_writes_the_shared_evaluation_curves(uninterrupted: tuple[Path, Any]) -> None:
+    """eval/return, eval/fall_rate, eval/velocity and time/* of KeepBestPolicy's evaluation after every
+    phase, against the four axes of the benchmark's EvalWriters; no eval/cost (not measured on those episodes)."""
+    out, outcome = uninterrupted
+    rows = run_state(out).checkpoint.rows
+    curves = eval_curves(out)
+    assert {tag for _, tag in curves} == {
+        "eval/return",
+        "eval/fall_rate",
+        "eval/velocity",
+        "time/env_steps",
+        "time/sim_steps",
+        "time/wall_s",
+        "time/iteration",
+    }
+    returns = [pytest.approx(r["best/eval_return"], abs=1e-4) for r in rows]
+    assert [v for _, v in curves["iteration", "eval/return"]] == returns
+    assert [i for i, _ in outcome.keep_best.evaluations] == [s for s, _ in curves["iteration", "eval/return"]]
+    for axis, column in (("iteration", "iteration"), ("env_steps", "env_steps"), ("sim_steps", "sim_steps")):
+        assert [s for s, _ in curves[axis, "eval/return"]] == [r[column] for r in rows], axis
+    assert [s for s, _ in curves["wall_s", "eval/return"]] == [round(r["wall_s"]) for r in rows]
+    assert [r["env_steps"] for r in rows] == sorted({r["env_steps"] for r in rows})
+    assert rows[-1]["sim_steps"] == run_state(out).checkpoint.simulated_steps
+    assert all(0.0 <= v <= 1.0 for _, v in curves["env_steps", "eval/fall_rate"])
+    # The SB3 logger's own run is untouched beside them.
+    assert tensorboard_scalars(out, "best/eval_return") == [
+        (r["env_steps"], pytest.approx(r["best/eval_return"], abs=1e-4)) for r in rows
+    ]
+
+
+def test_the_export_rebuilds_the_curves_idempotently(uninterrupted: tuple[Path, Any], tmp_path: Path) -> None:
+    """--export-tensorboard writes the curves the training wrote, from iterations.csv; twice gives the same;
+    rows of a run written before the curves existed (no counters) get theirs from the SB3 events."""
+    import shutil
+
+    reference_out, _ = uninterrupted
+    out = tmp_path / "run"
+    shutil.copytree(reference_out, out)
+    written = eval_curves(reference_out)
+    script.main(["--export-tensorboard", str(out)])
+    assert eval_curves(out) == written
+    assert script.export_tensorboard(out) == 4
+    assert eval_curves(out) == written
+    # The old CSV layout: no counters, no fall rate or velocity.
+    with open(out / "iterations.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    dropped = ("env_steps", "sim_steps", "best/eval_fall_rate", "best/eval_velocity")
+    with open(out / "iterations.csv", "w", newline="") as f:
+        writer = csv.DictWriter(f, fieldnames=[k for k in rows[0] if k not in dropped])
+        writer.writeheader()
+        writer.writerows([{k: v for k, v in r.items() if k not in dropped} for r in rows])
+    script.export_tensorboard(out)
+    old = eval_curves(out)
+    assert ("env_steps", "eval/fall_rate") not in old and ("env_steps", "eval/velocity") not in old
+    for axis in ("env_steps", "wall_s", "iteration"):
+        assert old[axis, "eval/return"] == written[axis, "eval/return"], axis
+    # The initialization does not log time/sim_steps: its point is on the other axes only.
+    assert old["sim_steps", "eval/return"] == written["sim_steps", "eval/return"][1:]
+    # A finished run's final evaluation is one more point at the final counters, eval/cost included.
+    (out / "evaluation.json").write_text(
+        json.dumps(
+            {
+                "benchmark": {"ret": 12.5, "cost": 3.25, "fall_rate": 0.5, "velocity": 0.25, "length": 9.0},
+                "train_seconds": 100.0,
+                "iterations": 3,
+                "num_timesteps": int(rows[-1]["env_steps"]),
+                "sim_steps": int(rows[-1]["sim_steps"]),
+            }
+        )
+    )
+    assert script.export_tensorboard(out) == 5
+    final = eval_curves(out)
+    assert final["iteration", "eval/cost"] == [(3, 3.25)]
+    assert final["sim_steps", "eval/return"][-1] == (int(rows[-1]["sim_steps"]), 12.5)
+    assert final["wall_s", "eval/return"][:-1] == written["wall_s", "eval/return"]
+
+
+def test_the_committed_long_run_checkpoint_still_loads_and_exports(tmp_path: Path) -> None:
+    """The Walker2d-v5 long run's checkpoint (format 1, rows without counters), read from a copy: it loads,
+    and its curves are rebuilt from its CSV and SB3 events."""
+    import shutil
+
+    source = ROOT / "benchmarks" / "results" / "gps" / "walker2d_long_seed0"
+    if not (source / script.CHECKPOINT_FILE).is_file():
+        pytest.skip("no committed long run")
+    out = tmp_path / "run"
+    shutil.copytree(source, out)
+    checkpoint = script.RunCheckpoint.read(out / script.CHECKPOINT_FILE)
+    assert checkpoint.settings.env == "Walker2d-v5" and checkpoint.iteration >= 11
+    assert len(checkpoint.rows) == checkpoint.iteration + 1
+    assert script.export_tensorboard(out) >= checkpoint.iteration + 1
+    curves = eval_curves(out)
+    assert [s for s, _ in curves["iteration", "eval/return"]][: checkpoint.iteration + 1] == list(
+        range(checkpoint.iteration + 1)
+    )
+    assert len(curves["env_steps", "eval/return"]) == len(curves["iteration", "eval/return"])
 
 
 @pytest.mark.slow
@@ -316,6 +435,10 @@ def test_a_run_killed_by_sigkill_resumes_bit_for_bit(uninterrupted: tuple[Path, 
     assert_same_parameters(reference.model.policy.state_dict(), final.policy.state_dict())
     summary = json.loads((out / "evaluation.json").read_text())
     assert summary["iterations"] == 3 and summary["sessions"] == 2
+    # The shared curves: every iteration once (the kill's lost points gone), then the final evaluation.
+    curves = eval_curves(out)
+    assert [step for step, _ in curves["iteration", "eval/return"]] == [0, 1, 2, 3, 3]
+    assert curves["iteration", "eval/cost"] == [(3, pytest.approx(summary["benchmark"]["cost"]))]
 
 
 @pytest.mark.slow
@@ -407,12 +530,12 @@ def test_random_states_round_trip_exactly(tmp_path: Path) -> None:
     """Every generator the checkpoint captures, after JSON and back, draws what the original draws."""
     model = script.build_model(TINY, tmp_path, script.Resources(threads=1), verbose=0)
     model._dyn().initial_state(seed=0)  # the env's generator exists once it has been reset
-    states, torch_state = script.capture_random_states(model)
+    states, torch_state = checkpoint_module.capture_random_states(model)
     states = json.loads(json.dumps(states))
-    generators = script._generators(model)
+    generators = checkpoint_module.generators(model)
     expected = {name: gen.random(3) for name, gen in generators.items()}
     expected_global = (np.random.random(3), random.random(), th.rand(3))  # noqa: NPY002
-    script.restore_random_states(model, states, torch_state)
+    checkpoint_module.restore_random_states(model, states, torch_state)
     for name, gen in generators.items():
         np.testing.assert_array_equal(gen.random(3), expected[name], err_msg=name)
     np.testing.assert_array_equal(np.random.random(3), expected_global[0])  # noqa: NPY002

@@ -18,7 +18,9 @@ SB3 logger writes to ``tb/train_1`` (its ``train/``, ``rollout/``, ``gps/`` and 
 from __future__ import annotations
 
 import logging
+import shutil
 import time
+from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -67,11 +69,16 @@ class EvalWriters:
     """The four TensorBoard writers of a run's evaluation curves (see the module docstring).
 
     :param tb_dir: the run's ``tb/`` directory.
+    :param rebuild: first delete the axis folders ``tb_dir/<axis>/`` (and what they hold), so that what is
+        written next replaces an earlier session's curves instead of adding to them (a resumed run rewrites
+        its points from its checkpoint, and TensorBoard shows a point written twice twice).
     """
 
-    def __init__(self, tb_dir: Path) -> None:
+    def __init__(self, tb_dir: Path, rebuild: bool = False) -> None:
         from torch.utils.tensorboard import SummaryWriter
 
+        if rebuild:
+            clear_axes(tb_dir)
         self.writers = {axis: SummaryWriter(log_dir=str(tb_dir / axis)) for axis in AXES}
 
     def write(self, point: EvalPoint) -> None:
@@ -79,26 +86,51 @@ class EvalWriters:
 
         :param point: the evaluation.
         """
-        x = {
-            "env_steps": point.env_steps,
-            "sim_steps": point.sim_steps,
-            "wall_s": int(round(point.wall_s)),
-            "iteration": point.iteration,
-        }
-        for axis, w in self.writers.items():
-            step = x[axis]
-            for tag, attr in EVAL_TAGS.items():
-                w.add_scalar(f"eval/{tag}", float(getattr(point, attr)), global_step=step)
-            w.add_scalar("time/env_steps", point.env_steps, global_step=step)
-            w.add_scalar("time/sim_steps", point.sim_steps, global_step=step)
-            w.add_scalar("time/wall_s", point.wall_s, global_step=step)
-            w.add_scalar("time/iteration", point.iteration, global_step=step)
+        self.write_scalars(
+            {
+                "env_steps": point.env_steps,
+                "sim_steps": point.sim_steps,
+                "wall_s": point.wall_s,
+                "iteration": point.iteration,
+            },
+            {
+                **{f"eval/{tag}": float(getattr(point, attr)) for tag, attr in EVAL_TAGS.items()},
+                "time/env_steps": point.env_steps,
+                "time/sim_steps": point.sim_steps,
+                "time/wall_s": point.wall_s,
+                "time/iteration": point.iteration,
+            },
+        )
+
+    def write_scalars(self, axes: Mapping[str, float], scalars: Mapping[str, float]) -> None:
+        """Write scalars at one point of the curves, against each axis of ``axes`` (a run that does not know
+        a point's position on an axis leaves that axis out, and one that does not measure a tag leaves the
+        tag out: nothing is made up).
+
+        :param axes: the point's position on some of :data:`AXES` (``wall_s`` is rounded to whole seconds).
+        :param scalars: tag -> value (``eval/*`` and ``time/*``).
+        :raises KeyError: for an axis not in :data:`AXES`.
+        """
+        for axis, position in axes.items():
+            w = self.writers[axis]
+            step = int(round(position)) if axis == "wall_s" else int(position)
+            for tag, value in scalars.items():
+                w.add_scalar(tag, float(value), global_step=step)
             w.flush()
 
     def close(self) -> None:
         """Close the writers."""
         for w in self.writers.values():
             w.close()
+
+
+def clear_axes(tb_dir: Path) -> None:
+    """Delete the evaluation curves' axis folders ``tb_dir/<axis>/`` (the algorithm's own logs stay).
+
+    :param tb_dir: a run's ``tb/`` directory.
+    """
+    for axis in AXES:
+        shutil.rmtree(tb_dir / axis, ignore_errors=True)
 
 
 class BenchCallback(BaseCallback):
@@ -148,17 +180,21 @@ class BenchCallback(BaseCallback):
         self.history: list[EvalPoint] = []
         self.stopped_by: str | None = None
         self.eval_seconds = 0.0
+        #: Training seconds of the run's earlier sessions (a resumed run's, :mod:`sb3_gps.bench.checkpoint`).
+        self.spent_before = 0.0
+        #: Periodic-evaluation seconds of the earlier sessions (:attr:`eval_seconds` counts this session's).
+        self.eval_seconds_before = 0.0
         self._last_eval = (0.0, 0, 0)
         self._calls = 0
         self._bar: Any = None
 
     # ------------------------------------------------------------------ counters
     def elapsed(self) -> float:
-        """Training seconds since the run started (evaluation time excluded)."""
+        """Training seconds since the run started (evaluation time excluded; earlier sessions included)."""
         # A GPS model that loaded its initial plans from a cache is charged the seconds they took to plan,
         # so that the cache buys no training time in an equal-wall-clock comparison.
         reused = float(getattr(getattr(self, "model", None), "reused_planning_seconds", 0.0))
-        return time.perf_counter() - self.start_time - self.eval_seconds + reused
+        return self.spent_before + time.perf_counter() - self.start_time - self.eval_seconds + reused
 
     def fraction(self) -> float:
         """The largest fraction of a budget limit used so far (1 = done)."""

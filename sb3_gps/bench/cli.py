@@ -9,6 +9,7 @@ Examples::
     sb3-gps-bench run smoke --out runs/bench
     sb3-gps-bench run vs-ppo --envs Swimmer-v5 --algos cgps ppo --seeds 2 --budget-minutes 45 --jobs 2
     sb3-gps-bench run vs-ppo --executor ray          # on the Ray cluster this machine is part of
+    sb3-gps-bench run vs-ppo-long --out runs/bench   # 3 x 3 hours; the same command continues it after a kill
     sb3-gps-bench report runs/bench
     sb3-gps-bench ioc-driving --models gp linear --out runs/ioc-driving
 """
@@ -38,7 +39,11 @@ def _parser() -> argparse.ArgumentParser:
     )
     sub = p.add_subparsers(dest="command", required=True)
     sub.add_parser("list", help="the suites, envs and algorithms")
-    r = sub.add_parser("run", help="run a suite (finished runs are skipped: an interrupted suite resumes)")
+    r = sub.add_parser(
+        "run",
+        help="run a suite (finished runs are skipped and a PPO, A2C, SAC or mpcgps run interrupted half way "
+        "continues from its checkpoint: an interrupted suite resumes)",
+    )
     r.add_argument("suite", choices=sorted(SUITES))
     r.add_argument("--envs", nargs="+", default=None, help="env ids (default: the suite's)")
     r.add_argument("--algos", nargs="+", default=None, help="algorithms (default: the suite's)")
@@ -68,6 +73,13 @@ def _parser() -> argparse.ArgumentParser:
         "--no-plan-cache",
         action="store_true",
         help="plan every GPS run's initial distributions itself (default: share them via OUT/plan_cache)",
+    )
+    r.add_argument(
+        "--checkpoint-minutes",
+        type=float,
+        default=10.0,
+        help="least training minutes between two checkpoints of a PPO, A2C or SAC run (mpcgps: every "
+        "iteration); 0: no checkpoints, an interrupted run starts again (default 10)",
     )
     rep = sub.add_parser("report", help="table, CSV/JSON summaries and figures from finished runs")
     rep.add_argument("dir", type=Path)
@@ -124,6 +136,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     """Run (or resume) a suite; see :func:`main`."""
     from tqdm.auto import tqdm
 
+    from sb3_gps.bench.checkpoint import CHECKPOINT_FILE
     from sb3_gps.bench.runner import load_result, plan_runs, run_local
 
     suite = SUITES[args.suite]
@@ -140,9 +153,12 @@ def cmd_run(args: argparse.Namespace) -> int:
         train_on_gps_cost=args.train_on_gps_cost,
         progress=progress and args.jobs == 1 and args.executor == "local",
         plan_cache=not args.no_plan_cache,
+        checkpoint_every_seconds=60.0 * args.checkpoint_minutes if args.checkpoint_minutes > 0 else None,
     )
     finished = sum(load_result(s) is not None for s in specs)
-    _write(f"{suite.name}: {len(specs)} runs, {finished} finished earlier, writing to {args.out}")
+    checkpointed = sum(load_result(s) is None and (s.run_dir / CHECKPOINT_FILE).is_file() for s in specs)
+    resuming = f", {checkpointed} to continue from a checkpoint" if checkpointed else ""
+    _write(f"{suite.name}: {len(specs)} runs, {finished} finished earlier{resuming}, writing to {args.out}")
     bar = tqdm(total=len(specs), desc=f"{suite.name} runs", position=0, disable=not progress, initial=0)
 
     def on_result(spec: RunSpec, result: dict[str, Any]) -> None:

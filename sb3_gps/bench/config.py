@@ -9,6 +9,7 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
+from typing import Literal
 
 
 @dataclass(frozen=True)
@@ -119,6 +120,39 @@ class EvalSettings:
 
 
 @dataclass(frozen=True)
+class MPCSettings:
+    """MPCGuidedGPS' own settings (:class:`~sb3_gps.algos.mpc_guided.MPCGuidedGPS` and its replanning teacher,
+    :class:`~sb3_gps.trajopt.teacher.TeacherSettings`); the defaults are the classes'.
+
+    :param teacher_horizon: the teacher's window ``H``, in steps.
+    :param iterations_per_replan: iLQG iterations per replanning.
+    :param replan_every: replan every this many steps.
+    :param initial_iterations: iLQG iterations of each episode's first window.
+    :param teacher_tolerance: relative cost decrease that ends a replanning's iterations (the window iLQG's
+        ``tol_rel_cost``), or ``None`` for the run's ``ILQGSettings()`` (what MPCGuidedGPS plans its windows
+        with when given no teacher settings, as the benchmark's ``mpcgps`` did before these settings existed).
+    :param warm_start_mu: the first ``mu`` of every replanning after an episode's first.
+    :param exploration_std: exploration noise, as a fraction of half the control range.
+    :param beta_decay: DAgger's mixing decay per iteration.
+    :param dual_step_size: the largest change of ``log2 lambda`` per iteration.
+    :param executor: where the labelled episodes run (the same labels on each).
+    :param workers: worker processes or Ray CPUs of a parallel executor, or ``None`` for its default.
+    """
+
+    teacher_horizon: int = 80
+    iterations_per_replan: int = 2
+    replan_every: int = 2
+    initial_iterations: int = 50
+    teacher_tolerance: float | None = None
+    warm_start_mu: float = 1e-3
+    exploration_std: float = 0.05
+    beta_decay: float = 0.5
+    dual_step_size: float = 1.0
+    executor: Literal["serial", "process", "ray"] = "serial"
+    workers: int | None = None
+
+
+@dataclass(frozen=True)
 class GPSSettings:
     """Constructor settings shared by the GPS classes in a suite.
 
@@ -133,6 +167,7 @@ class GPSSettings:
     :param policy_fit_iterations: L-BFGS iterations per policy fit.
     :param initial_action_std: sets the temperature (see :class:`~sb3_gps.algos.base.GuidedPolicySearch`),
         and the initial policy noise of the baselines without trajectory distributions.
+    :param mpc: MPCGuidedGPS' own settings (``mpcgps`` runs only).
     """
 
     n_conditions: int = 4
@@ -144,6 +179,7 @@ class GPSSettings:
     hidden: tuple[int, ...] = (50,)
     policy_fit_iterations: int = 100
     initial_action_std: float = 0.1
+    mpc: MPCSettings = field(default_factory=MPCSettings)
 
 
 @dataclass(frozen=True)
@@ -250,6 +286,10 @@ class RunSpec:
     :param plan_cache: GPS-family runs load and store their planned initial distributions in
         :attr:`plan_cache_dir`, shared by every run under ``out`` (the cache's keys hold every setting that
         determines a plan, so sharing is safe); a loaded plan is charged its planning time and steps.
+    :param checkpoint_every_seconds: a resumable algorithm's run (``AlgoSpec.resumable``) replaces its
+        ``checkpoint.zip`` between collection phases once this many training seconds have passed since the
+        last (a GPS run: after every iteration whatever this is), so that an interrupted run resumes
+        (:mod:`sb3_gps.bench.checkpoint`); ``None``: no checkpoints (an interrupted run starts again).
     """
 
     suite: str
@@ -265,6 +305,7 @@ class RunSpec:
     threads: int | None = None
     variant: str = ""
     plan_cache: bool = True
+    checkpoint_every_seconds: float | None = 600.0
 
     @property
     def plan_cache_dir(self) -> Path | None:

@@ -32,6 +32,7 @@ from sb3_gps.bench.config import (
     Budget,
     EvalSettings,
     GPSSettings,
+    MPCSettings,
     PPOHyperparams,
     RunSpec,
     SACHyperparams,
@@ -53,12 +54,16 @@ class AlgoSpec:
     :param family: ``"gps"`` (counts its own simulated steps) or ``"sb3"`` (model-free: sim steps = env steps).
     :param description: one line for ``list``.
     :param build: makes the model of a run.
+    :param resumable: its runs checkpoint between collection phases and an interrupted run resumes from its
+        checkpoint (:mod:`sb3_gps.bench.checkpoint`: the model's ``save``/``load`` keeps all it trains on);
+        otherwise an interrupted run starts again.
     """
 
     name: str
     family: Literal["gps", "sb3"]
     description: str
     build: Builder
+    resumable: bool = False
 
 
 @dataclass(frozen=True)
@@ -351,12 +356,43 @@ def _build_sac(run: RunSpec, tensorboard_log: str | None) -> BaseAlgorithm:
 
 
 def _build_mpcgps(run: RunSpec, tensorboard_log: str | None) -> BaseAlgorithm:
-    return MPCGuidedGPS("MlpPolicy", run.env_id, **_common(run, tensorboard_log))
+    from sb3_gps.algos.mpc_guided import MixingSchedule
+    from sb3_gps.trajopt.ilqg import ILQGSettings
+    from sb3_gps.trajopt.teacher import TeacherSettings
+
+    m = run.gps.mpc
+    # ILQGSettings() without a tolerance: the windows' iLQG settings MPCGuidedGPS uses without teacher settings.
+    ilqg = ILQGSettings() if m.teacher_tolerance is None else ILQGSettings(tol_rel_cost=m.teacher_tolerance)
+    teacher = TeacherSettings(
+        horizon=m.teacher_horizon,
+        iterations_per_replan=m.iterations_per_replan,
+        ilqg_settings=ilqg,
+        warm_start_mu=m.warm_start_mu,
+        replan_every=m.replan_every,
+        initial_iterations=m.initial_iterations,
+    )
+    return MPCGuidedGPS(
+        "MlpPolicy",
+        run.env_id,
+        teacher_settings=teacher,
+        exploration_std=m.exploration_std,
+        mixing=MixingSchedule(decay=m.beta_decay),
+        dual_step_size=m.dual_step_size,
+        executor=m.executor,
+        n_workers=m.workers,
+        **_common(run, tensorboard_log),
+    )
 
 
 register_algorithm(AlgoSpec("cgps", "gps", "ConstrainedGPS (thesis §5.4)", _build_cgps))
 register_algorithm(
-    AlgoSpec("mpcgps", "gps", "MPCGuidedGPS: DAgger on a replanning soft-iLQG teacher (§5.2 adaptive)", _build_mpcgps)
+    AlgoSpec(
+        "mpcgps",
+        "gps",
+        "MPCGuidedGPS: DAgger on a replanning soft-iLQG teacher (§5.2 adaptive)",
+        _build_mpcgps,
+        resumable=True,
+    )
 )
 register_algorithm(AlgoSpec("vgps", "gps", "VariationalGPS (thesis §5.3)", _build_vgps))
 register_algorithm(
@@ -418,9 +454,9 @@ register_algorithm(
     )
 )
 register_algorithm(AlgoSpec("tbdp", "gps", "TBDP: nearest-neighbour lookup over the DDP controllers", _build_tbdp))
-register_algorithm(AlgoSpec("ppo", "sb3", "SB3 PPO, rl-zoo3 hyperparameters", _build_ppo))
-register_algorithm(AlgoSpec("a2c", "sb3", "SB3 A2C, rl-zoo3 hyperparameters", _build_a2c))
-register_algorithm(AlgoSpec("sac", "sb3", "SB3 SAC, rl-zoo3 hyperparameters", _build_sac))
+register_algorithm(AlgoSpec("ppo", "sb3", "SB3 PPO, rl-zoo3 hyperparameters", _build_ppo, resumable=True))
+register_algorithm(AlgoSpec("a2c", "sb3", "SB3 A2C, rl-zoo3 hyperparameters", _build_a2c, resumable=True))
+register_algorithm(AlgoSpec("sac", "sb3", "SB3 SAC, rl-zoo3 hyperparameters", _build_sac, resumable=True))
 
 GPS_ALGOS = ("cgps", "vgps", "isgps")
 STOCK_ENVS = ("Swimmer-v5", "Hopper-v5", "Walker2d-v5")
@@ -460,6 +496,34 @@ register_suite(
         algos=(*GPS_ALGOS, "mpcgps", "ppo", "sac", "a2c", "pg"),
         seeds=1,
         budget=Budget(wall_minutes=None, sim_steps=VS_PPO_SIM_STEPS),
+    )
+)
+
+LONG_RUN_MPC = MPCSettings(
+    teacher_horizon=80,
+    iterations_per_replan=24,
+    replan_every=4,
+    initial_iterations=50,
+    teacher_tolerance=1e-3,
+    warm_start_mu=1e-3,
+    exploration_std=0.05,
+    beta_decay=0.5,
+    dual_step_size=0.1,
+    executor="process",
+    workers=2,
+)
+"""MPCGuidedGPS' settings of the Walker2d-v5 long run (``benchmarks/results/gps/walker2d_long_seed0``: its
+command line, and ``benchmarks/train_mpc_gps.py``'s defaults for the rest)."""
+register_suite(
+    Suite(
+        name="vs-ppo-long",
+        description="MPCGuidedGPS with the long run's settings vs SB3 PPO and SAC (rl-zoo3) on Walker2d-v5, "
+        "180 min a run (checkpointed: an interrupted run resumes)",
+        envs=("Walker2d-v5",),
+        algos=("mpcgps", "ppo", "sac"),
+        seeds=1,
+        budget=Budget(wall_minutes=180.0),
+        gps=GPSSettings(n_conditions=2, horizon=1000, hidden=(64, 64), policy_fit_iterations=100, mpc=LONG_RUN_MPC),
     )
 )
 

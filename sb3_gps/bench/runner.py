@@ -6,9 +6,10 @@ A run's directory is ``OUT/suite/env/algo/seedN`` (:attr:`RunSpec.run_dir`): the
 In suites with the thesis' measure (``EvalSettings.training_start_samples``) a GPS run also records what the
 thesis' figures and bars need (``extra.thesis``, :class:`TrainingStartCurve`). ``result.json`` is written
 once, at the end, to a temporary file that is then ``os.replace``-d into place, so a result is either
-complete or absent. A run with a result is never run again; one without (interrupted) is cleared and run
-from the start. Executors: in-process (``jobs=1``), a ``spawn`` process pool (``jobs>1``, each worker
-single-threaded) and Ray (:mod:`sb3_gps.bench.ray_executor`).
+complete or absent. A run with a result is never run again; one without (interrupted) resumes from its
+``checkpoint.zip`` if its algorithm writes one (PPO, A2C, SAC, MPCGuidedGPS: :mod:`sb3_gps.bench.checkpoint`),
+and is otherwise cleared and run from the start. Executors: in-process (``jobs=1``), a ``spawn`` process
+pool (``jobs>1``, each worker single-threaded) and Ray (:mod:`sb3_gps.bench.ray_executor`).
 """
 
 from __future__ import annotations
@@ -111,6 +112,7 @@ def plan_runs(
     train_on_gps_cost: bool = False,
     progress: bool = False,
     plan_cache: bool = True,
+    checkpoint_every_seconds: float | None = RunSpec.checkpoint_every_seconds,
 ) -> list[RunSpec]:
     """The runs of a suite, in order env, algo, sweep point (``Suite.hidden_sweep``), seed.
 
@@ -124,6 +126,8 @@ def plan_runs(
     :param progress: show a per-run progress bar (in-process runs).
     :param plan_cache: share planned initial distributions between the GPS-family runs under ``out``
         (:attr:`RunSpec.plan_cache`).
+    :param checkpoint_every_seconds: least training seconds between two checkpoints of a resumable SB3 run,
+        or ``None`` for no checkpoints (:attr:`RunSpec.checkpoint_every_seconds`).
     :return: the run specs.
     :raises KeyError: for an unregistered algorithm.
     """
@@ -155,6 +159,7 @@ def plan_runs(
             progress=progress,
             variant=variant,
             plan_cache=plan_cache,
+            checkpoint_every_seconds=checkpoint_every_seconds,
         )
         for env in (tuple(envs) if envs else suite.envs)
         for algo in algos
@@ -336,7 +341,7 @@ def _spec_dict(spec: RunSpec) -> dict[str, Any]:
     return d
 
 
-def execute_run(spec: RunSpec) -> dict[str, Any]:
+def execute_run(spec: RunSpec, callbacks: Sequence[BaseCallback] = ()) -> dict[str, Any]:
     """Run one benchmark run to its budget, evaluate it and write its result (or return the existing one).
 
     Writes under :attr:`RunSpec.run_dir`: ``tb/`` (TensorBoard: the evaluation curves, see
@@ -349,7 +354,14 @@ def execute_run(spec: RunSpec) -> dict[str, Any]:
     ``extra.training_start`` (the benchmark's summary of it), ``extra.training_start_last`` (of the last policy,
     under a keep-best rule) and ``extra.thesis`` (:func:`thesis_record`).
 
+    A resumable algorithm's run (``AlgoSpec.resumable``, with ``spec.checkpoint_every_seconds`` set and
+    without the thesis' measure, whose per-iteration record is not checkpointed) writes ``checkpoint.zip``
+    between collection phases and continues from it when run again after an interruption
+    (:mod:`sb3_gps.bench.checkpoint`); ``result.json`` then records ``sessions`` > 1. The checkpoint is
+    deleted once the result is written. Any other interrupted run is cleared and run from the start.
+
     :param spec: the run.
+    :param callbacks: more SB3 callbacks, called after the run's own (e.g. a test's fault injection).
     :return: the result (with ``"skipped": True`` when it had finished before).
     """
     done = load_result(spec)
@@ -361,36 +373,53 @@ def execute_run(spec: RunSpec) -> dict[str, Any]:
         return {**done, "skipped": True}
     import torch as th
 
+    from sb3_gps.bench import checkpoint as ckpt
     from sb3_gps.bench.callbacks import BenchCallback, EvalWriters
     from sb3_gps.callbacks import KeepBestPolicy
 
     run_dir = spec.run_dir
-    if run_dir.exists():
-        logger.info("%s: clearing an interrupted run", spec.key)
-        shutil.rmtree(run_dir)
-    run_dir.mkdir(parents=True)
+    algo = ALGORITHMS[spec.algo]
+    thesis = spec.evaluation.training_start_samples > 0
+    resumable = algo.resumable and spec.checkpoint_every_seconds is not None and not thesis
+    resumed = ckpt.read_checkpoint(spec) if resumable else None
+    if resumed is None:
+        if run_dir.exists():
+            logger.info("%s: clearing an interrupted run", spec.key)
+            shutil.rmtree(run_dir)
+        run_dir.mkdir(parents=True)
+    else:
+        logger.info(
+            "%s: resuming from its checkpoint (session %d, %.0f s of training spent)",
+            spec.key,
+            resumed.sessions + 1,
+            resumed.spent_s,
+        )
+    sessions = 1 if resumed is None else resumed.sessions + 1
     if spec.threads is not None:
         th.set_num_threads(spec.threads)
     start = time.perf_counter()
-    algo = ALGORITHMS[spec.algo]
-    writers = EvalWriters(run_dir / "tb")
+    # A resumed run's curves are rebuilt from its checkpoint: points written after it must not appear twice.
+    writers = EvalWriters(run_dir / "tb", rebuild=resumed is not None)
+    model: BaseAlgorithm | None = None
     try:
         model = algo.build(spec, str(run_dir / "tb"))
         hyperparameters = constructor_settings(model)
+        if resumed is not None:
+            model = ckpt.restore_model(model, spec, resumed, str(run_dir / "tb"))
         cb = BenchCallback(
             spec.env_id, spec.budget, spec.evaluation, writers, start, progress=spec.progress, description=spec.key
         )
         total = UNBOUNDED_TIMESTEPS
         if algo.family == "sb3" and spec.budget.sim_steps is not None:
-            total = spec.budget.sim_steps  # model-free: simulated steps are env steps
-        callbacks: list[BaseCallback] = [cb]
+            # Model-free: simulated steps are env steps. A resumed learn adds its num_timesteps to the total.
+            total = max(spec.budget.sim_steps - model.num_timesteps, 0)
+        run_callbacks: list[BaseCallback] = [cb]
         start_state, start_record = training_start(model, spec)
-        thesis = spec.evaluation.training_start_samples > 0
         curve: TrainingStartCurve | None = None
         if thesis and algo.family == "gps":
             # GPS iterations only: an SB3 baseline's collection phases are a few env steps (A2C, SAC) to a rollout.
             curve = TrainingStartCurve(spec, start_state, cb, guiding_samples=spec.gps.n_samples)
-            callbacks.append(curve)
+            run_callbacks.append(curve)
         keep: KeepBestPolicy | None = None
         if spec.evaluation.keep_best_seeds:
             keep = KeepBestPolicy(
@@ -400,8 +429,21 @@ def execute_run(spec: RunSpec) -> dict[str, Any]:
                 min_interval_s=spec.evaluation.keep_best_every_seconds,
                 restore_at_end=False,
             )
-            callbacks.insert(0, keep)
-        model.learn(total, callback=callbacks, tb_log_name="train")
+            run_callbacks.insert(0, keep)
+        if resumed is not None:
+            ckpt.restore_callbacks(resumed, model, cb, keep)
+            for point in cb.history:
+                writers.write(point)
+            run_callbacks.insert(0, ckpt.RestoreRandomStates(resumed.random_states, resumed.torch_random_state))
+        if resumable:
+            every_s = float(spec.checkpoint_every_seconds)  # type: ignore[arg-type]
+            run_callbacks.append(ckpt.Checkpointer(spec, cb, keep, every_s, sessions, resumed is not None))
+        model.learn(
+            total,
+            callback=[*run_callbacks, *callbacks],
+            tb_log_name="train",
+            reset_num_timesteps=resumed is None,
+        )
         train_s = cb.elapsed()  # periodic evaluations excluded, as in the budget
         if cb.stopped_by is None:
             cb.stopped_by = "total_timesteps"
@@ -447,7 +489,8 @@ def execute_run(spec: RunSpec) -> dict[str, Any]:
             "family": algo.family,
             "stopped_by": cb.stopped_by,
             "train_wall_s": train_s,
-            "periodic_eval_wall_s": cb.eval_seconds,
+            "periodic_eval_wall_s": cb.eval_seconds_before + cb.eval_seconds,
+            "sessions": sessions,
             "env_steps": env_steps(model),
             "sim_steps": sim_steps(model),
             "iterations": iterations(model, cb.rollouts),
@@ -469,7 +512,11 @@ def execute_run(spec: RunSpec) -> dict[str, Any]:
         }
     finally:
         writers.close()
+        close_executor = getattr(model, "close_executor", None)
+        if close_executor is not None:
+            close_executor()  # an MPCGuidedGPS' label workers, if any
     write_json_atomic(spec.result_path, result)
+    (run_dir / ckpt.CHECKPOINT_FILE).unlink(missing_ok=True)  # the result supersedes it
     return {**result, "skipped": False}
 
 
