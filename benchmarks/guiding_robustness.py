@@ -14,7 +14,9 @@ the control range, as ``initial_action_std``), then measures on the true dynamic
 Two feedback laws are compared: q's own ``K`` (the box-QP gains of the final soft iLQG backward pass, zero
 for controls that the Newton step would push past a bound) and the *free-set* gains, an LQR recursion at
 the nominal in which only controls that sit at a bound with the gradient pointing outward are clamped
-(:func:`~sb3_gps.trajopt.backward_pass.backward_pass` with ``feedforward=False``).
+(:func:`~sb3_gps.trajopt.backward_pass.backward_pass` with ``feedforward=False``). ``--tracking`` adds
+TVLQR tracking gains (:func:`tracking_gains`): the same free-set recursion on a diagonal cost of every state
+deviation, the classic way to hold a nominal trajectory.
 
 On the thesis models (``sb3_gps/ThesisHopper-v0``, ``sb3_gps/ThesisWalker2d-v0``) the samples also carry
 the env's motor noise (``MujocoDynamics.draw_motor_noise``, as the GPS classes' sample rollouts; off with
@@ -56,8 +58,13 @@ def main() -> None:
     p.add_argument("--seed", type=int, default=0, help="reset seed of the planned condition")
     p.add_argument("--action-std", type=float, default=0.1)
     p.add_argument("--samples", type=int, default=20)
-    p.add_argument("--scales", type=float, nargs="+", default=[1.0, 0.3, 0.1],
-                   help="scales of q's noise std to sample at (0: the motor noise alone)")
+    p.add_argument(
+        "--scales",
+        type=float,
+        nargs="+",
+        default=[1.0, 0.3, 0.1],
+        help="scales of q's noise std to sample at (0: the motor noise alone)",
+    )
     p.add_argument("--starts", type=int, default=20, help="held-out reset states (seeds 1000, 1001, ...)")
     p.add_argument("--target-velocity", type=float, default=None, help="override the cost's v*")
     p.add_argument("--control-weight", type=float, default=None, help="override the cost's w_u")
@@ -71,13 +78,35 @@ def main() -> None:
         "thesis used smoothed contacts); the health check and cost stay the env's",
     )
     p.add_argument("--cost", nargs="*", default=[], metavar="NAME=VALUE", help="LocomotionCost.for_env overrides")
-    p.add_argument("--ground", type=float, nargs=3, default=None, metavar=("WEIGHT", "ALLOWANCE", "BOUND"),
-                   help="add a GroundPenetrationCost with these parameters")
+    p.add_argument(
+        "--ground",
+        type=float,
+        nargs=3,
+        default=None,
+        metavar=("WEIGHT", "ALLOWANCE", "BOUND"),
+        help="add a GroundPenetrationCost with these parameters",
+    )
     p.add_argument("--no-motor-noise", action="store_true", help="samples without the env's motor noise")
-    p.add_argument("--average-control", type=float, nargs="+", default=None,
-                   help="the thesis models' average |u| (scalar or per actuator) that scales the motor noise")
+    p.add_argument(
+        "--average-control",
+        type=float,
+        nargs="+",
+        default=None,
+        help="the thesis models' average |u| (scalar or per actuator) that scales the motor noise",
+    )
     p.add_argument("--load-plan", type=Path, default=None, help="a bench_planning.py --save file (unscaled q)")
     p.add_argument("--gain-scale", type=float, default=1.0, help="multiply both feedback laws' gains by this")
+    p.add_argument(
+        "--tracking",
+        type=float,
+        nargs=3,
+        action="append",
+        default=[],
+        metavar=("W_POS", "W_VEL", "R"),
+        help="also sample with TVLQR tracking gains of the nominal: the free-set LQR of the cost "
+        "W_POS |dq|^2 + W_VEL |dv|^2 + R |du|^2 on the nominal's linearization (forward position free); "
+        "repeatable",
+    )
     p.add_argument("--load", type=Path, default=None)
     p.add_argument("--save", type=Path, default=None)
     p.add_argument("--out", type=Path, default=None, help="write the results as JSON here")
@@ -147,6 +176,14 @@ def main() -> None:
     if held is None:
         raise RuntimeError("Q_uu is not positive definite at the nominal: no free-set gains")
     K_free = held.K
+    feedback_laws: list[tuple[str, np.ndarray]] = [
+        ("box_qp", args.gain_scale * q.K),
+        ("free_set", args.gain_scale * K_free),
+    ]
+    for w_pos, w_vel, r in args.tracking:
+        feedback_laws.append(
+            (f"tracking_{w_pos:g}_{w_vel:g}_{r:g}", tracking_gains(A, B, q.U_ref, dyn, w_pos, w_vel, r))
+        )
 
     rng = np.random.default_rng(0)
     noise = rng.standard_normal((args.samples, T, dyn.nu))
@@ -174,14 +211,17 @@ def main() -> None:
         "max_gain_box_qp": float(np.linalg.norm(q.K, axis=(1, 2)).max()),
         "max_gain_free_set": float(np.linalg.norm(K_free, axis=(1, 2)).max()),
         "gain_scale": args.gain_scale,
+        "max_gain_tracking": {name: float(np.linalg.norm(K, axis=(1, 2)).max()) for name, K in feedback_laws[2:]},
     }
-    for name, K in (("box_qp", args.gain_scale * q.K), ("free_set", args.gain_scale * K_free)):
+    for name, K in feedback_laws:
         for s in args.scales:
             c = LinearGaussianController(q.X_ref, q.U_ref, K, q.k, q.chol * s, dyn.state_diff, dyn.control_bounds)
             X, U = dyn.rollout_feedback(np.broadcast_to(x0, (args.samples, dyn.nx)).copy(), c, noise, motor)
             h = healthy_steps(X)
             result[f"{name}_noise_{s}"] = {
-                "healthy_all": float(np.mean(h >= T)), "median_steps": float(np.median(h)), **cost_stats(X, U)
+                "healthy_all": float(np.mean(h >= T)),
+                "median_steps": float(np.median(h)),
+                **cost_stats(X, U),
             }
         c = LinearGaussianController(q.X_ref, q.U_ref, K, q.k, None, dyn.state_diff, dyn.control_bounds)
         X, _ = dyn.rollout_feedback(starts.copy(), c)
@@ -195,10 +235,11 @@ def main() -> None:
         args.out.parent.mkdir(parents=True, exist_ok=True)
         args.out.write_text(json.dumps(result, indent=2))
     for key, value in result.items():
-        if isinstance(value, dict):
+        if isinstance(value, dict) and "healthy_all" in value:
             band = (
                 f", cost {value['cost_mean']:.1f} [{value['cost_minus_2sd']:.1f}, {value['cost_plus_2sd']:.1f}]"
-                if "cost_mean" in value else ""
+                if "cost_mean" in value
+                else ""
             )
             print(
                 f"{key:28s} healthy for all {T} steps: {value['healthy_all']:.2f}, median {value['median_steps']:.0f}"
@@ -206,6 +247,47 @@ def main() -> None:
             )
         else:
             print(f"{key:28s} {value}")
+
+
+def tracking_gains(
+    A: np.ndarray, B: np.ndarray, U: np.ndarray, dyn: Any, w_pos: float, w_vel: float, r: float
+) -> np.ndarray:
+    """TVLQR gains that hold the nominal: the free-set LQR of a diagonal tracking cost on the linearization.
+
+    The locomotion cost is flat in most of the state inside the health ranges (only velocity, height and pitch
+    are penalized), so the LQR of its local expansion has no reason to correct a leg's phase or a joint's drift
+    until it shows in those terms; the tracking cost penalizes every tangent coordinate but the forward position
+    (which the gait is meant to change).
+
+    :param A: state Jacobians ``[T, ndx, ndx]`` along the nominal.
+    :param B: control Jacobians ``[T, ndx, nu]``.
+    :param U: the nominal's controls ``[T, nu]`` (for the free set at the control bounds).
+    :param dyn: the dynamics (its ``ndx``, ``nv``, ``nu`` and ``control_bounds``).
+    :param w_pos: weight of the position (and orientation) deviations.
+    :param w_vel: weight of the velocity deviations.
+    :param r: weight of the control deviations.
+    :return: the gains ``[T, nu, ndx]``.
+    """
+    from sb3_gps.trajopt import backward_pass
+
+    T, ndx, nu = U.shape[0], dyn.ndx, dyn.nu
+    Q = np.diag(np.r_[np.full(ndx - dyn.nv, w_pos), np.full(dyn.nv, w_vel)])
+    Q[0, 0] = 0.0
+    held = backward_pass(
+        A,
+        B,
+        np.zeros((T + 1, ndx)),
+        np.zeros((T, nu)),
+        np.broadcast_to(Q, (T + 1, ndx, ndx)).copy(),
+        np.broadcast_to(r * np.eye(nu), (T, nu, nu)).copy(),
+        np.zeros((T, nu, ndx)),
+        bounds=dyn.control_bounds,
+        U=U,
+        feedforward=False,
+    )
+    if held is None:
+        raise RuntimeError("the tracking LQR's Q_uu is not positive definite")
+    return held.K
 
 
 if __name__ == "__main__":
