@@ -164,6 +164,28 @@ def test_train_on_gps_cost_runs_get_their_own_directories_and_reward(tmp_path, c
     assert "no rl-zoo3 A2C hyperparameters for HalfCheetah-v5" in caplog.text
 
 
+def test_gps_runs_on_the_stock_cost_get_their_own_directories_and_cost(tmp_path):
+    """The mirror of --train-on-gps-cost (issue 36, point 4): GPS runs trained on minus the stock reward."""
+    from sb3_gps.costs import LocomotionCost, StockRewardCost
+
+    specs = plan_runs(
+        SUITES["vs-ppo"], tmp_path, envs=["Swimmer-v5"], algos=["cgps", "mpcgps", "ppo"], train_gps_on_stock_cost=True
+    )
+    assert [s.key for s in specs] == [
+        "vs-ppo/Swimmer-v5/cgps-stockcost/seed0",
+        "vs-ppo/Swimmer-v5/mpcgps-stockcost/seed0",
+        "vs-ppo/Swimmer-v5/ppo/seed0",
+    ]
+    default = plan_runs(SUITES["vs-ppo"], tmp_path, envs=["Swimmer-v5"], algos=["cgps"])[0]
+    assert default.run_dir != specs[0].run_dir
+    for spec, expected in ((specs[0], StockRewardCost), (specs[1], StockRewardCost), (default, LocomotionCost)):
+        model = ALGORITHMS[spec.algo].build(spec, None)
+        assert isinstance(model.cost, expected), (spec.key, type(model.cost))
+    # SB3 runs are untouched by the flag: the stock reward, no wrapper
+    venv = ALGORITHMS["ppo"].build(specs[2], None).get_env()
+    assert not isinstance(venv.venv.envs[0], GPSCostReward)
+
+
 # ---------------------------------------------------------------------- evaluation
 def test_evaluation_matches_a_replay_of_the_same_actions():
     """Zero actions on Hopper: the evaluation's return, cost, fall and velocity agree with replaying the actions

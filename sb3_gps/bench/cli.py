@@ -68,6 +68,12 @@ def _parser() -> argparse.ArgumentParser:
         action="store_true",
         help="train the SB3 baselines on -(GPS cost), not the stock reward (runs: ALGO-gpscost; GPS: no effect)",
     )
+    r.add_argument(
+        "--train-gps-on-stock-cost",
+        action="store_true",
+        help="train the GPS runs on minus the stock reward, not their default cost (runs: ALGO-stockcost; SB3: "
+        "no effect)",
+    )
     r.add_argument("--no-progress", action="store_true", help="no progress bars")
     r.add_argument(
         "--no-plan-cache",
@@ -159,6 +165,7 @@ def cmd_run(args: argparse.Namespace) -> int:
         seeds=args.seeds,
         budget=_budget(args, suite.budget),
         train_on_gps_cost=args.train_on_gps_cost,
+        train_gps_on_stock_cost=args.train_gps_on_stock_cost,
         progress=progress and args.jobs == 1 and args.executor == "local",
         plan_cache=not args.no_plan_cache,
         checkpoint_every_seconds=60.0 * args.checkpoint_minutes if args.checkpoint_minutes > 0 else None,

@@ -276,7 +276,12 @@ class RunSpec:
     :param evaluation: the evaluation settings.
     :param gps: GPS constructor settings (ignored by the SB3 baselines).
     :param train_on_gps_cost: train an SB3 baseline on ``-(GPS cost)`` instead of the stock reward (its runs
-        get their own directories, :attr:`label`); GPS always optimizes the GPS cost, so GPS runs leave it off.
+        get their own directories, :attr:`label`); GPS runs leave it off.
+    :param train_gps_on_stock_cost: train a GPS-family run on minus the stock reward
+        (:class:`~sb3_gps.costs.stock.StockRewardCost`, ``cost="stock"``) instead of the GPS classes' default
+        cost: the mirror of :attr:`train_on_gps_cost`, so that both families can be compared on either
+        objective. Its runs get their own directories (``ALGO-stockcost``); SB3 runs leave it off. Its
+        evaluation still reports the stock return and the default GPS cost.
     :param out: the benchmark's root directory.
     :param progress: show a progress bar over the run's budget (in-process runs).
     :param threads: torch and GPS simulation threads of the run; ``None`` (in-process runs) uses every core,
@@ -300,6 +305,7 @@ class RunSpec:
     evaluation: EvalSettings = field(default_factory=EvalSettings)
     gps: GPSSettings = field(default_factory=GPSSettings)
     train_on_gps_cost: bool = False
+    train_gps_on_stock_cost: bool = False
     out: Path = Path("runs/bench")
     progress: bool = False
     threads: int | None = None
@@ -314,9 +320,14 @@ class RunSpec:
 
     @property
     def label(self) -> str:
-        """The algorithm as reported: its name, with ``-gpscost`` when trained on ``-(GPS cost)`` and the
-        sweep point (``-h5``) in a suite with a sweep axis."""
-        label = f"{self.algo}-gpscost" if self.train_on_gps_cost else self.algo
+        """The algorithm as reported: its name, with ``-gpscost`` when an SB3 run is trained on ``-(GPS cost)``,
+        ``-stockcost`` when a GPS run is trained on minus the stock reward, and the sweep point (``-h5``) in a
+        suite with a sweep axis."""
+        label = self.algo
+        if self.train_on_gps_cost:
+            label += "-gpscost"
+        if self.train_gps_on_stock_cost:
+            label += "-stockcost"
         return f"{label}-{self.variant}" if self.variant else label
 
     @property

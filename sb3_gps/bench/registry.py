@@ -216,6 +216,8 @@ def _common(run: RunSpec, tensorboard_log: str | None) -> dict[str, Any]:
         "tensorboard_log": tensorboard_log,
         "n_threads": run.threads,
         "plan_cache": run.plan_cache_dir,
+        # None: the class' default cost (the locomotion cost where one exists, the stock reward elsewhere).
+        "cost": "stock" if run.train_gps_on_stock_cost else None,
     }
 
 

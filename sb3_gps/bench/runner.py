@@ -110,6 +110,7 @@ def plan_runs(
     seeds: int | None = None,
     budget: Budget | None = None,
     train_on_gps_cost: bool = False,
+    train_gps_on_stock_cost: bool = False,
     progress: bool = False,
     plan_cache: bool = True,
     checkpoint_every_seconds: float | None = RunSpec.checkpoint_every_seconds,
@@ -125,6 +126,8 @@ def plan_runs(
     :param seeds: number of seeds (default: the suite's).
     :param budget: the budget of every run (default: the suite's).
     :param train_on_gps_cost: train the SB3 baselines on ``-(GPS cost)`` (GPS runs are unaffected).
+    :param train_gps_on_stock_cost: train the GPS-family runs on minus the stock reward (SB3 runs are
+        unaffected; :attr:`RunSpec.train_gps_on_stock_cost`).
     :param progress: show a per-run progress bar (in-process runs).
     :param plan_cache: share planned initial distributions between the GPS-family runs under ``out``
         (:attr:`RunSpec.plan_cache`).
@@ -161,6 +164,7 @@ def plan_runs(
             evaluation=suite.evaluation_for(env),
             gps=gps,
             train_on_gps_cost=train_on_gps_cost and ALGORITHMS[algo].family == "sb3",
+            train_gps_on_stock_cost=train_gps_on_stock_cost and ALGORITHMS[algo].family == "gps",
             out=Path(out),
             progress=progress,
             variant=variant,
