@@ -49,6 +49,7 @@ import dataclasses
 import logging
 import os
 import time
+from collections.abc import Sequence
 from dataclasses import dataclass
 from typing import Any
 
@@ -329,9 +330,25 @@ class MPCGuidedGPS(GuidedPolicySearch):
         :param beta: the probability of executing the teacher's action (else the policy's).
         :return: the episodes, in condition order, and their times.
         """
+        return self.label_episodes(self._seeds(iteration), iteration, beta)
+
+    def label_episodes(self, seeds: Sequence[int], iteration: int, beta: float) -> LabelBatch:
+        """Labelled episodes from the given reset seeds, one task per seed on :attr:`label_executor`, with the
+        current policy and ``lambda``: :meth:`label_conditions` for any starts, e.g. held-out ones, to measure
+        the teacher's disagreement with the policy where the policy itself goes. Changes nothing in the model
+        but its dynamics' count of simulated steps.
+
+        :param seeds: the reset seeds of the episodes' first states.
+        :param iteration: seeds the episodes' generators (with each episode's index in ``seeds``).
+        :param beta: the probability of executing the teacher's action (else the policy's).
+        :return: the episodes, in the order of ``seeds``, and their times.
+        :raises ValueError: if ``seeds`` is empty.
+        """
+        if len(seeds) == 0:
+            raise ValueError("label_episodes needs at least one reset seed")
         dyn = self._dyn()
         job = self._label_job(iteration, beta)
-        tasks = [LabelTask(condition=i, reset_seed=seed) for i, seed in enumerate(self._seeds(iteration))]
+        tasks = [LabelTask(condition=i, reset_seed=int(seed)) for i, seed in enumerate(seeds)]
         steps_before = dyn.simulated_steps
         t0 = time.perf_counter()
         results = self.label_executor.run(job, tasks, LabelContext(dyn, self.teacher()))
