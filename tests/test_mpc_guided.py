@@ -175,6 +175,46 @@ def test_policy_balances_the_pendulum_from_held_out_starts() -> None:
     assert sum(ep.length == 1000 for ep in episodes) >= 9, [ep.length for ep in episodes]
 
 
+@pytest.mark.slow
+def test_suite_teacher_balances_the_pendulum_under_the_default_cost() -> None:
+    """The ``vs-ppo-model`` suite's teacher on InvertedPendulum under the GPS default cost (no ``cost=``) keeps
+    the pole up from a held-out reset seed, acting on the true env with the exploration noise of training.
+    (Under the plain stock cost with the default 80-step window it fell after 10-14 steps: a zero column of
+    ``B`` at controls on their upper bound failed every backward pass, and the alive bonus is flat.)"""
+    from sb3_gps.bench.registry import MODEL_ENV_SETTINGS
+    from sb3_gps.trajopt.ilqg import ILQGSettings
+
+    gps = next(e.gps for e in MODEL_ENV_SETTINGS if e.env_id == PENDULUM)
+    assert gps is not None
+    m = gps.mpc
+    settings = TeacherSettings(
+        horizon=m.teacher_horizon,
+        iterations_per_replan=m.iterations_per_replan,
+        replan_every=m.replan_every,
+        initial_iterations=m.initial_iterations,
+        warm_start_mu=m.warm_start_mu,
+        ilqg_settings=ILQGSettings() if m.teacher_tolerance is None else ILQGSettings(tol_rel_cost=m.teacher_tolerance),
+    )
+    model = MPCGuidedGPS("MlpPolicy", PENDULUM, teacher_settings=settings, n_conditions=1, n_threads=1)
+    teacher = model.teacher()
+    env = gym.make(PENDULUM)
+    env.reset(seed=1000)
+    d = env.unwrapped.data
+    half = 0.5 * (env.action_space.high - env.action_space.low)
+    rng = np.random.default_rng(1000)
+    teacher.reset(np.concatenate([d.qpos, d.qvel, d.act]))
+    steps = 0
+    for t in range(300):
+        label = teacher.label(t, np.concatenate([d.qpos, d.qvel, d.act]))
+        _, _, terminated, _, _ = env.step(label.mean + m.exploration_std * half * rng.standard_normal(half.shape))
+        if terminated:
+            break
+        steps += 1
+    env.close()
+    assert steps == 300
+    assert teacher.timings.fallbacks == 0
+
+
 def test_keep_best_policy_restores_the_best_evaluated_policy() -> None:
     from sb3_gps.callbacks import KeepBestPolicy
 

@@ -279,3 +279,56 @@ def test_every_registered_mujoco_env_is_reproduced(env_id):
     assert np.all(np.isfinite(A)) and np.all(np.isfinite(B))
     assert dyn.frame_skip == env.unwrapped.frame_skip
     dyn.close()
+
+
+def test_controls_at_a_bound_are_differenced_into_the_box():
+    """A control at its upper bound: u + eps would be clamped (a zero column of B), so the difference steps
+    down, into the box; at the lower bound u + eps already does. Centered differences use the inner row."""
+    from sb3_gps.dynamics.mujoco import control_fd_directions
+
+    dyn = MujocoDynamics.from_env("InvertedPendulum-v5", n_threads=1)
+    lo, hi = dyn.control_bounds
+    x = dyn.initial_state(seed=0)
+    U = np.array([[hi[0]], [lo[0]], [0.5]])
+    X = dyn.rollout(x, U)
+    eps = 1e-6
+    np.testing.assert_array_equal(control_fd_directions(U, dyn.control_bounds, eps), [[-1.0], [1.0], [1.0]])
+    assert control_fd_directions(U, None, eps).tolist() == [[1.0]] * 3
+
+    def one_sided(t: int, s: float) -> np.ndarray:
+        return dyn.state_diff(dyn.step(X[t], U[t]), dyn.step(X[t], U[t] + s * eps)) / (s * eps)
+
+    expected = np.stack([one_sided(0, -1.0), one_sided(1, 1.0), one_sided(2, 1.0)])[:, :, None]
+    for centered in (False, True):
+        _, B = dyn.linearize(X, U, eps=eps, centered=centered)
+        assert np.abs(B[:, :, 0]).max(axis=1).min() > 1e-2  # no zero column, at either bound
+        np.testing.assert_allclose(B[:2], expected[:2], rtol=0, atol=1e-6)
+        if not centered:
+            np.testing.assert_allclose(B[2], expected[2], rtol=0, atol=1e-6)
+    # Still zero where even the inner perturbation is clamped (a control outside the box by more than eps).
+    _, B_out = dyn.linearize(X[:1], U[:1] + 1.0)
+    assert np.abs(B_out).max() == 0.0
+    dyn.close()
+
+
+def test_backward_pass_without_control_cost_succeeds_at_a_clamped_control():
+    """The failure this direction fixes: with ``l_uu = 0`` a zero column of B leaves ``Q~_uu = l_uu + B^T (V_xx +
+    mu I) B`` singular for every ``mu``; with the inner difference the regularized pass succeeds."""
+    from sb3_gps.trajopt.backward_pass import backward_pass
+
+    dyn = MujocoDynamics.from_env("InvertedPendulum-v5", n_threads=1)
+    lo, hi = dyn.control_bounds
+    T = 5
+    U = np.full((T, 1), hi[0])
+    X = dyn.rollout(dyn.initial_state(seed=0), U)
+    A, B = dyn.linearize(X, U)
+    ndx = dyn.ndx
+    lxx = np.broadcast_to(np.diag([1.0, 10.0, 0.1, 0.1]), (T + 1, ndx, ndx)).copy()
+    lx = np.einsum("tij,tj->ti", lxx, X[:, :ndx])
+    args = (lx, np.zeros((T, 1)), lxx, np.zeros((T, 1, 1)), np.zeros((T, 1, ndx)))
+    kwargs = {"bounds": dyn.control_bounds, "U": U}
+    assert backward_pass(A, B, *args, 1.0, **kwargs) is not None
+    # With the outward (clamped) difference B would be zero, and no mu would help.
+    for mu in (1.0, 1e6):
+        assert backward_pass(A, np.zeros_like(B), *args, mu, **kwargs) is None
+    dyn.close()

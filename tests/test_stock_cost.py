@@ -333,3 +333,56 @@ def test_a_saved_model_keeps_its_stock_cost(tmp_path) -> None:
     assert isinstance(loaded.cost, StockRewardCost)
     X, U = model.controllers[0].X_ref, model.controllers[0].U_ref
     np.testing.assert_array_equal(loaded.cost.value(X, U), model.cost.value(X, U))
+
+
+@pytest.mark.parametrize("centered", [False, True])
+def test_control_derivatives_at_a_bound_come_from_inside_the_box(centered: bool) -> None:
+    # MuJoCo clamps a control at its bound: u + eps there reads nothing, so the cost differences, as
+    # MujocoDynamics.linearize, step into the box and give the one-sided gradient from inside it.
+    dyn = dynamics("Reacher-v5")
+    cost = StockRewardCost(dyn.env, n_threads=1, fd_centered=centered)
+    lo, hi = dyn.control_bounds
+    U = np.array([[hi[0], lo[1]], [lo[0], hi[1]]])
+    X = dyn.rollout(dyn.initial_state(seed=2), U)
+    D = cost.evaluate(X, U)
+    h = 1e-6
+    inward = np.where(U >= hi, -1.0, 1.0)
+    gu = np.empty((2, dyn.nu))
+    for j in range(dyn.nu):
+        e = np.zeros((2, dyn.nu))
+        e[:, j] = h * inward[:, j]
+        gu[:, j] = (cost.value(X, U + e)[:2] - cost.value(X, U)[:2]) / (h * inward[:, j])
+    reward_part = gu - 2.0 * cost.control_weight * U  # the part the read-outs carry, zero if clamped away
+    assert np.abs(reward_part).min() > 1e-3
+    np.testing.assert_allclose(D.lu, gu, rtol=0.0, atol=1e-4)
+
+
+def test_extra_barriers_and_their_errors() -> None:
+    plain = StockRewardCost("InvertedPendulum-v5", n_threads=1)
+    cost = StockRewardCost("InvertedPendulum-v5", n_threads=1, extra_barriers=[(0, -1.0, 1.0, 0.5)])
+    assert [(b.x_index, b.lower, b.upper, b.margin) for b in cost.barriers][1:] == [(0, -1.0, 1.0, 0.5)]
+    X = np.zeros((3, 4))
+    X[1, 0], X[2, 0] = 0.7, -1.0
+    np.testing.assert_allclose(cost._barrier(X) - plain._barrier(X), [0.0, 10.0 * 0.4**2, 10.0], atol=1e-12)
+    assert StockRewardCost("InvertedPendulum-v5", barrier_weight=0.0, extra_barriers=[(0, -1, 1, 1)]).barriers == ()
+    for bad in [(9, -1.0, 1.0, 0.5), (0, 1.0, -1.0, 0.5), (0, -1.0, 1.0, 0.0)]:
+        with pytest.raises(ValueError, match="extra_barriers"):
+            StockRewardCost("InvertedPendulum-v5", extra_barriers=[bad])
+
+
+def test_default_cost_of_the_inverted_pendulum() -> None:
+    # Its alive bonus is flat inside the healthy range: the GPS default adds a barrier from upright on, one
+    # on the cart's rail and a control term (default_cost's docstring has the measurements). The class'
+    # own default is untouched (test_barriers_follow_the_health_ranges), and so is every other env's.
+    cost = default_cost("InvertedPendulum-v5", n_threads=1)
+    assert isinstance(cost, StockRewardCost)
+    assert [(b.x_index, b.lower, b.upper, b.margin) for b in cost.barriers] == [(1, -0.2, 0.2, 0.2), (0, -1, 1, 1)]
+    assert cost.control_regularization == 0.1
+    env = gym.make("InvertedPendulum-v5")
+    X, U, R = env_trajectory(env, 10, seed=0)
+    np.testing.assert_allclose(cost.reward(X, U), R, rtol=0.0, atol=1e-6)
+    expected = -R + 250.0 * X[:10, 1] ** 2 + 10.0 * X[:10, 0] ** 2 + 0.1 * U[:, 0] ** 2
+    np.testing.assert_allclose(cost.value(X, U)[:10], expected, rtol=0.0, atol=1e-9)
+    env.close()
+    other = default_cost("InvertedDoublePendulum-v5", n_threads=1)
+    assert isinstance(other, StockRewardCost) and other.control_regularization == 0.0 and other.barriers == ()

@@ -559,10 +559,12 @@ MODEL_ENV_SETTINGS = (
     # env up to `max_steps` (sb3_gps.evaluation.rollout_in_env), so neither would stop at the TimeLimit: both
     # are set to the stock episode here, so that training covers the states of the stock episode and the
     # "stock return" is the return of that episode. The pendulums keep the defaults (1000-step episodes,
-    # MPCGuidedGPS' own default horizon; the GPS cost over the first 500 steps).
+    # MPCGuidedGPS' own default horizon; the GPS cost over the first 500 steps). InvertedPendulum's teacher
+    # plans 20-step windows (0.8 s): with the default 80 (3.2 s, chosen for the walkers' landings) its plans
+    # under the default cost drop the pole within 70 steps (see MODEL_ALGOS).
     EnvSettings("Reacher-v5", gps=GPSSettings(horizon=50), evaluation=EvalSettings(max_steps=50, cost_horizon=50)),
     EnvSettings("Pusher-v5", gps=GPSSettings(horizon=100), evaluation=EvalSettings(max_steps=100, cost_horizon=100)),
-    EnvSettings("InvertedPendulum-v5", gps=GPSSettings(horizon=1000)),
+    EnvSettings("InvertedPendulum-v5", gps=GPSSettings(horizon=1000, mpc=MPCSettings(teacher_horizon=20))),
     EnvSettings("InvertedDoublePendulum-v5", gps=GPSSettings(horizon=1000)),
 )
 """Per-env settings of ``vs-ppo-model`` and ``vs-ppo-model-sim``: each env's GPS horizon and evaluated episode
@@ -579,7 +581,26 @@ exploration noise 0.05): under the default cost the teacher alone scored -3.3 an
 actions: -11.8, -11.0) and -35.3 on Pusher (zero actions: -54.6), but dropped InvertedPendulum's pole after 10
 and 14 steps and InvertedDoublePendulum's after 11 and 12 (zero actions: 27 and 22 steps, 11 and 11), while
 the same teacher on InvertedPendulum with a quadratic cost (as in ``tests/test_mpc_guided.py``) balanced it for
-all 1000 steps."""
+all 1000 steps.
+
+Why, and the fix (2026-12-24, measured with the suite's teacher, its ``ILQGSettings()`` windows, reset seeds
+1000-1004 and noise 0.05 on the true env). (1) Numerical: a control the box QP put on its *upper* bound was
+differenced with ``u + eps``, which MuJoCo clamps, so ``B`` had a zero column there; with no control cost
+``Q~_uu = B^T (V_xx + mu I) B`` was then singular for every ``mu`` and the windows failed ("mu exceeded").
+``MujocoDynamics.linearize`` and ``StockRewardCost.evaluate`` now difference such controls into the box
+(:func:`~sb3_gps.dynamics.mujoco.control_fd_directions`); no backward pass fails any more, but alone this kept
+the pole up for 25, 25, 16, 6 and 11 steps (37 to 77 with 20-step windows). (2) InvertedPendulum's
+alive bonus is flat while the pole is healthy and says nothing about the cart's rail, so its default cost
+(:func:`~sb3_gps.costs.stock.default_cost`) gets a barrier from upright on, a rail barrier and a control term,
+and its teacher plans 20-step windows (:data:`MODEL_ENV_SETTINGS`). InvertedPendulum, steps kept up: before
+6, 20, 8, 24, 15; with both changes 1000 on all five seeds (about 10 s an episode on one core); with the new
+cost but 80-step windows 41, 30, 28, 65, 36. InvertedDoublePendulum (its default cost is unchanged): before 12,
+11, 10, 15, 14 steps (returns 101, 91, 82, 128, 119), after 18, 15, 14, 8, 10 (156, 128, 119, 63, 82) with no
+failed window; it is not solved: without noise, 20-step windows and a rail barrier ``x^2`` it stays up for
+1000 steps (returns 9358 and 9359, seeds 1000-1001: the ceiling, about 9.36 a step), but with the noise it
+falls within 50 steps at two iterations per replanning (144 steps on seed 1000 at 20 iterations). Reacher and
+Pusher (seeds 1000-1001, stock episodes) are unchanged: Reacher -3.65 and -2.72 before and after, Pusher -33.9
+and -36.5 before, -33.9 and -35.5 after."""
 
 register_suite(
     Suite(

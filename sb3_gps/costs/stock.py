@@ -33,6 +33,7 @@ from __future__ import annotations
 
 import os
 import threading
+from collections.abc import Sequence
 from concurrent.futures import ThreadPoolExecutor
 from typing import TYPE_CHECKING, Any, NamedTuple
 
@@ -97,6 +98,25 @@ def default_cost(
     :class:`StockRewardCost` for Ant, HumanoidStandup, InvertedPendulum, InvertedDoublePendulum, Pusher and
     Reacher.
 
+    The stock costs are :class:`StockRewardCost`'s defaults except InvertedPendulum's, whose reward (an alive
+    bonus) is flat wherever the pole is healthy, so that a short-horizon planner sees nothing of where the
+    episode is heading (measured with MPCGuidedGPS' replanning teacher, reset seeds 1000-1004, exploration
+    0.05: under the plain stock cost the pole fell within 80 steps with 20-step windows, within 25 with
+    80-step ones, although no window's backward pass failed). It gets three additions, none changing the
+    reward (:meth:`StockRewardCost.reward`) itself:
+
+    * ``barrier_margin=0.2``, the whole half-width of the healthy ``|angle| < 0.2``: the barrier is then the
+      quadratic ``250 angle^2`` from upright on (with the default margin 0.1 it is zero, and the cost flat,
+      while ``|angle| < 0.1``, and the plan only reacts once the pole is halfway out);
+    * a barrier on the cart's rail, ``|qpos[0]| < 1`` (the limited ``slider`` joint) with margin 1, i.e.
+      ``10 x^2``: nothing in the reward stops the cart drifting while it balances, and at the rail's end
+      the cart stops and the pole falls (measured: the cart reached it after 300 steps);
+    * ``control_regularization=0.1`` (:data:`PENDULUM_CONTROL_REGULARIZATION`): the reward has no control
+      cost, and with 0.01 the plans were bang-bang enough that one seed in five fell within 1000 steps.
+
+    With these and a teacher window of 20 steps (the ``vs-ppo-model`` suite's setting; 80 steps still
+    fail) the teacher keeps the pole up for all 1000 steps from seeds 1000-1004.
+
     :param env: an env id or a made env (then its registered id, if any, gives the locomotion cost, as
         ``LocomotionCost.for_env(env_id)``).
     :param choice: ``None``, ``"locomotion"`` or ``"stock"``.
@@ -118,12 +138,35 @@ def default_cost(
             family = stock_env_family(made)
             choice = "stock" if family is not None and family not in LOCOMOTION_ENVS else "locomotion"
         if choice == "stock":
-            return StockRewardCost(made, n_threads=n_threads)
+            return StockRewardCost(made, n_threads=n_threads, **_default_stock_settings(made))
         spec = made.unwrapped.spec
         return LocomotionCost.for_env(made if spec is None else spec.id)
     finally:
         if isinstance(env, str):
             made.close()
+
+
+PENDULUM_CONTROL_REGULARIZATION = 0.1
+"""``control_regularization`` of InvertedPendulum's default cost (see :func:`default_cost`)."""
+
+
+def _default_stock_settings(env: gymnasium.Env[Any, Any]) -> dict[str, Any]:
+    """The :class:`StockRewardCost` keyword arguments of :func:`default_cost` for ``env`` (none but for
+    InvertedPendulum; see :func:`default_cost`)."""
+    if stock_env_family(env) != "InvertedPendulum":
+        return {}
+    import mujoco
+
+    model: Any = env.unwrapped.model  # type: ignore[attr-defined]
+    slider = int(mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, "slider"))
+    if slider < 0 or not model.jnt_limited[slider]:
+        raise ValueError("InvertedPendulum's default cost needs the model's limited joint 'slider'")
+    lo, hi = (float(v) for v in model.jnt_range[slider])
+    return {
+        "barrier_margin": 0.2,
+        "control_regularization": PENDULUM_CONTROL_REGULARIZATION,
+        "extra_barriers": ((int(model.jnt_qposadr[slider]), lo, hi, 0.5 * (hi - lo)),),
+    }
 
 
 class _Barrier(NamedTuple):
@@ -168,15 +211,26 @@ class StockRewardCost(BaseCost):
     its alive bonus is in the value, and its distance penalty ``(y - 2)^2`` already pulls the tip up, so it
     gets no barrier.
 
+    The table is this class' default. The GPS classes' default cost (:func:`default_cost`) differs from it
+    on InvertedPendulum alone: barrier margin 0.2 (the barrier is ``250 angle^2`` from upright), a barrier
+    ``10 x^2`` on the cart's rail ``|x| < 1`` and ``control_regularization=0.1``, because its alive bonus
+    gives a planner no gradient inside the healthy range (see :func:`default_cost` for the measurements).
+
     :param env: an env id such as ``"Reacher-v5"`` (made with default arguments) or a made env instance.
     :param barrier_weight: cost of touching a health bound, per step; ``None`` means ``10 h`` with ``h``
         the env's healthy reward (1 for InvertedPendulum). 0 removes the barriers.
     :param barrier_margin: distance from a bound at which a barrier starts; ``None`` means
         ``min(0.2, width / 4)`` of each range.
+    :param extra_barriers: more barriers of the same form, each ``(state index, lower, upper, margin)`` on
+        ``x[index]`` (a ``qpos`` entry that is not a quaternion's, or a ``qvel`` one), with its own margin;
+        e.g. the cart's rail ``|qpos[0]| < 1`` of the pendulums (:func:`default_cost`). Default none.
     :param control_regularization: ``c >= 0``: adds ``c |u|^2`` to every step's cost (default 0: the value is
-        exactly minus the reward). InvertedPendulum and InvertedDoublePendulum have no control cost, so where
-        their controls sit at a ``ctrlrange`` bound (MuJoCo clamps them, ``d x' / d u = 0``) ``l_uu`` is 0 and
-        iLQG's ``Q_uu`` is singular; a small ``c`` (e.g. 1e-3) keeps it positive definite.
+        exactly minus the reward). InvertedPendulum and InvertedDoublePendulum have no control cost, so their
+        ``l_uu`` is 0 and iLQG's ``Q_uu`` is ``B^T V_xx' B`` alone; a ``c > 0`` adds curvature in the controls
+        (InvertedPendulum's default cost uses 0.1, see :func:`default_cost`). (At a ``ctrlrange`` bound, where
+        MuJoCo clamps the control, the control derivatives are taken into the box, as
+        :meth:`MujocoDynamics.linearize <sb3_gps.dynamics.mujoco.MujocoDynamics.linearize>` takes ``B``;
+        see :func:`~sb3_gps.dynamics.mujoco.control_fd_directions`.)
     :param contact_hessian: include the contact-force terms' Gauss-Newton curvature ``2 w_c J_c^T J_c`` (Ant,
         Humanoid, HumanoidStandup) in the Hessians. Off by default: contact forces are stiff in the state
         (``J_c`` reaches 1e5-1e6 at touchdown), so that curvature reaches 1e9 and makes iLQG's ``Q_uu`` so
@@ -197,6 +251,7 @@ class StockRewardCost(BaseCost):
         *,
         barrier_weight: float | None = None,
         barrier_margin: float | None = None,
+        extra_barriers: Sequence[tuple[int, float, float, float]] = (),
         control_regularization: float = 0.0,
         contact_hessian: bool = False,
         fd_eps: float = 1e-6,
@@ -209,11 +264,11 @@ class StockRewardCost(BaseCost):
         if isinstance(env, str):
             made = gymnasium.make(env)
             try:
-                self._setup(made, barrier_weight, barrier_margin)
+                self._setup(made, barrier_weight, barrier_margin, extra_barriers)
             finally:
                 made.close()
         elif isinstance(env, gymnasium.Env):
-            self._setup(env, barrier_weight, barrier_margin)
+            self._setup(env, barrier_weight, barrier_margin, extra_barriers)
         else:
             raise TypeError(f"StockRewardCost needs an env id or a gymnasium.Env, got {type(env).__name__}")
         if not (np.isfinite(control_regularization) and control_regularization >= 0.0):
@@ -244,7 +299,13 @@ class StockRewardCost(BaseCost):
         return cls(env, **kwargs)
 
     # ------------------------------------------------------------------ setup
-    def _setup(self, env: gymnasium.Env[Any, Any], barrier_weight: float | None, margin: float | None) -> None:
+    def _setup(
+        self,
+        env: gymnasium.Env[Any, Any],
+        barrier_weight: float | None,
+        margin: float | None,
+        extra: Sequence[tuple[int, float, float, float]],
+    ) -> None:
         import mujoco
 
         base: Any = env.unwrapped
@@ -268,6 +329,10 @@ class StockRewardCost(BaseCost):
         from sb3_gps.dynamics.tangent import JointLayout
 
         self._layout = JointLayout.from_model(model)
+        from sb3_gps.dynamics.mujoco import control_bounds_of
+
+        # Where MuJoCo clamps the controls: evaluate's control differences step into the box there.
+        self._clamp_bounds = control_bounds_of(model)
         self._spec = int(
             mujoco.mjtState.mjSTATE_TIME.value
             | mujoco.mjtState.mjSTATE_QPOS.value
@@ -357,6 +422,16 @@ class StockRewardCost(BaseCost):
             if t_index < 0:
                 raise ValueError(f"health range on the quaternion entry qpos[{x_index}] is not supported")
             barriers.append(_Barrier(x_index, t_index, float(lo), float(hi), mg))
+        for entry in extra if weight > 0.0 else []:
+            x_index, lo, hi, mg = int(entry[0]), float(entry[1]), float(entry[2]), float(entry[3])
+            if not (0 <= x_index < self.nq + self.nv and lo < hi and np.isfinite(mg) and mg > 0.0):
+                raise ValueError(
+                    f"extra_barriers entries are (state index < nx - na, lower < upper, margin > 0), got {entry}"
+                )
+            t_index = int(q2t[x_index]) if x_index < self.nq else self.nv + (x_index - self.nq)
+            if t_index < 0:
+                raise ValueError(f"a barrier on the quaternion entry qpos[{x_index}] is not supported")
+            barriers.append(_Barrier(x_index, t_index, lo, hi, mg))
         self.barriers: tuple[_Barrier, ...] = tuple(barriers)
         self._bar_x = np.array([b.x_index for b in barriers], dtype=np.int64)
         self._bar_t = np.array([b.tangent_index for b in barriers], dtype=np.int64)
@@ -385,6 +460,10 @@ class StockRewardCost(BaseCost):
     def __setstate__(self, state: dict[str, Any]) -> None:
         self.__dict__.update(state)
         self._lock = threading.Lock()
+        if "_clamp_bounds" not in state:  # pickled before the control bounds were kept
+            from sb3_gps.dynamics.mujoco import control_bounds_of
+
+            self._clamp_bounds = control_bounds_of(self.model)
 
     def close(self) -> None:
         """Stop the worker threads (they are restarted when needed)."""
@@ -611,6 +690,8 @@ class StockRewardCost(BaseCost):
         :return: per-step values and derivatives (Gauss-Newton Hessians for the simulated terms).
         :raises ValueError: on inconsistent shapes.
         """
+        from sb3_gps.dynamics.mujoco import control_fd_directions
+
         Xa, Ua = check_trajectory(X, U, nx=self.nx, nu=self.nu, batched=False)
         T = Ua.shape[0]
         nq, nv, nu, ndx, nx = self.nq, self.nv, self.nu, self.ndx, self.nx
@@ -623,17 +704,35 @@ class StockRewardCost(BaseCost):
         Up = np.repeat(Ua[:, None], P, axis=1)  # [T, P, nu]
         eye_v = np.eye(nv) * eps
         rows_v, rows_a, rows_u = np.arange(nv), np.arange(self.na), np.arange(nu)
+        # MuJoCo clamps a control at its upper bound, so u + eps there would read a zero derivative: as
+        # MujocoDynamics.linearize, the differences step into the box (control_fd_directions).
+        clamp_bounds = self._clamp_bounds
+        u_signs = None
+        if clamp_bounds is not None and not self.fd_centered:
+            u_signs = control_fd_directions(Ua, clamp_bounds, eps)
+            if not (u_signs < 0.0).any():
+                u_signs = None
         for k, s in enumerate(signs):
             base = 1 + k * n
             Xp[:, base : base + nv, :nq] = layout.integrate(Xa[:T, None, :nq], s * eye_v[None])
             Xp[:, base + nv + rows_v, nq + rows_v] += s * eps
             Xp[:, base + 2 * nv + rows_a, nq + nv + rows_a] += s * eps
-            Up[:, base + ndx + rows_u, rows_u] += s * eps
+            Up[:, base + ndx + rows_u, rows_u] += s * eps if u_signs is None else (s * eps) * u_signs
         Z = self._readouts(Xp.reshape(-1, nx), Up.reshape(-1, nu)).reshape(T, P, self._m)
         if self.fd_centered:
             J = (Z[:, 1 : 1 + n] - Z[:, 1 + n :]) / (2.0 * eps)
+            if clamp_bounds is not None:
+                # A control within eps of a bound: the one-sided difference into the box alone.
+                c_lo, c_hi = clamp_bounds
+                up = (Ua + eps > c_hi) & (Ua - eps >= c_lo)
+                down = (Ua - eps < c_lo) & (Ua + eps <= c_hi)
+                J_u = J[:, ndx:]
+                J_u[up] = -(Z[:, 1 + n + ndx :] - Z[:, :1])[up] / eps
+                J_u[down] = (Z[:, 1 + ndx : 1 + n] - Z[:, :1])[down] / eps
         else:
             J = (Z[:, 1:] - Z[:, :1]) / eps
+            if u_signs is not None:
+                J[:, ndx:] *= u_signs[:, :, None]
         J = np.nan_to_num(np.swapaxes(J, 1, 2), nan=0.0, posinf=0.0, neginf=0.0)  # [T, m, n]
         rho, G, H = self._rho(Z[:, 0], derivatives=True)
         assert G is not None and H is not None

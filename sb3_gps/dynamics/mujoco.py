@@ -59,6 +59,50 @@ _STEP_STATE = (
 _TIME_ORIGIN = 1.0
 
 
+def control_fd_directions(U: Array, bounds: tuple[Array, Array] | None, eps: float) -> Array:
+    """Which way a one-sided finite difference in each control points: ``+1`` (``u + eps``) or ``-1``.
+
+    MuJoCo clamps a ctrl-limited actuator's control to ``ctrlrange``, so a perturbation ``u + eps`` from a
+    control at (or within ``eps`` of) its upper bound is clamped away and its difference is 0: a zero column
+    of ``B = d x' / d u`` and of the cost's control gradient. Such a zero column is not the dynamics' slope
+    where iLQG can move the control (the box QP only allows steps into the box, ``k <= upper - u``), and
+    without a control cost it leaves ``Q_uu`` singular for every value-function regularization ``mu``
+    (``B^T (V_xx + mu I) B`` has the same null space as ``B``), so every backward pass fails. At the upper
+    bound the difference is therefore taken downward, ``u - eps``, the derivative from inside the box; at
+    the lower bound ``u + eps`` already points inside.
+
+    :param U: controls ``[..., nu]``.
+    :param bounds: ``(lower [nu], upper [nu])`` (``±inf`` for unlimited actuators), or ``None``.
+    :param eps: the perturbation size.
+    :return: ``[..., nu]`` of ``+1.0`` and ``-1.0`` (``-1`` where ``u + eps`` leaves the box and ``u - eps``
+        does not).
+    """
+    U = np.asarray(U, dtype=np.float64)
+    signs = np.ones(U.shape)
+    if bounds is not None:
+        lower, upper = bounds
+        signs[(U + eps > upper) & (U - eps >= lower)] = -1.0
+    return signs
+
+
+def control_bounds_of(model: mujoco.MjModel) -> tuple[Array, Array] | None:
+    """The bounds to which MuJoCo clamps ``model``'s controls: ``(lower, upper)`` from ``actuator_ctrlrange``
+    (``±inf`` for actuators that are not ctrl-limited), or ``None`` if no actuator is clamped (none is
+    ctrl-limited, or the model disables clamping with ``mjDSBL_CLAMPCTRL``).
+
+    :param model: the model.
+    :return: the bounds, or ``None``.
+    """
+    if int(model.opt.disableflags) & int(mujoco.mjtDisableBit.mjDSBL_CLAMPCTRL.value):
+        return None
+    limited = model.actuator_ctrllimited.astype(bool)
+    if not limited.any():
+        return None
+    lower = np.where(limited, model.actuator_ctrlrange[:, 0], -np.inf)
+    upper = np.where(limited, model.actuator_ctrlrange[:, 1], np.inf)
+    return lower, upper
+
+
 class MujocoDynamics:
     """The transition function of a Gymnasium MuJoCo env, with batched exact finite differences.
 
@@ -105,6 +149,8 @@ class MujocoDynamics:
         lower = np.where(limited, model.actuator_ctrlrange[:, 0], -np.inf)
         upper = np.where(limited, model.actuator_ctrlrange[:, 1], np.inf)
         self._bounds: tuple[Array, Array] | None = (lower, upper) if limited.any() else None
+        # Where MuJoCo actually clamps the controls (what linearize's differences must stay inside).
+        self._clamp_bounds = control_bounds_of(model)
         std = np.asarray(unwrapped.motor_noise_std, dtype=np.float64) if isinstance(unwrapped, NoisyMotors) else None
         if std is not None and std.shape != (self._nu,):
             raise ValueError(f"the env's motor_noise_std must have shape [nu={self._nu}], got {std.shape}")
@@ -524,7 +570,9 @@ class MujocoDynamics:
         All ``T * (ndx + nu + 1)`` perturbed states (twice the perturbations when ``centered``) are
         simulated in one multithreaded ``mujoco.rollout`` call. Perturbations are applied in the tangent
         space (``mj_integratePos`` semantics for quaternions) and next-state differences are taken with
-        ``mj_differentiatePos`` semantics.
+        ``mj_differentiatePos`` semantics. A control within ``eps`` of a bound that MuJoCo clamps it to is
+        differenced into the box (:func:`control_fd_directions`; centered differences use the inner side alone),
+        so ``B`` is the dynamics' slope where the control can move, not a clamped-away zero.
 
         :param X: states ``[T + 1, nx]`` or ``[T, nx]`` (only the first ``T`` are used).
         :param U: actions ``[T, nu]``.
@@ -569,13 +617,27 @@ class MujocoDynamics:
         C[:] = U[:, None, None, :]
         eye_v = np.eye(nv) * eps
         rows_v, rows_a, rows_u = np.arange(nv), np.arange(na), np.arange(nu)
+        # Controls whose perturbation the box would clamp: forward differences step into the box (u_signs),
+        # centered ones keep both rows and use the inner one alone (near_upper, near_lower: the controls
+        # within eps of their upper and of their lower bound, [T, nu]).
+        u_signs: Array | None = None
+        near_upper = near_lower = None
+        bounds = self._clamp_bounds
+        if bounds is not None:
+            if centered:
+                near_upper = (U + eps > bounds[1]) & (U - eps >= bounds[0])
+                near_lower = (U - eps < bounds[0]) & (U + eps <= bounds[1])
+            else:
+                signs_u = control_fd_directions(U, bounds, eps)
+                if (signs_u < 0.0).any():
+                    u_signs = signs_u
         for s_i, s in enumerate(signs):
             base = 1 + s_i * npert
             S[:, base : base + nv, q_at : q_at + nq] = self.layout.integrate(qpos[:, None], s * eye_v[None])
             S[:, base + nv + rows_v, v_at + rows_v] += s * eps
             if na:
                 S[:, base + 2 * nv + rows_a, a_at + rows_a] += s * eps
-            C[:, base + ndx + rows_u, :, rows_u] += s * eps
+            C[:, base + ndx + rows_u, :, rows_u] += s * eps if u_signs is None else (s * eps) * u_signs.T[:, :, None]
         out = self._buffer((1, 0), (T * P, self.frame_skip, self.nstate))
         w = None
         if warmstart is not None:
@@ -606,6 +668,14 @@ class MujocoDynamics:
             J = (dnext[:, :npert] - dnext[:, npert:]) / (2.0 * eps)
         else:
             J = dnext / eps
+        # Controls the box clamps on one side: the one-sided difference into the box (see
+        # control_fd_directions), the only one that sees the dynamics there.
+        J_u = J[:, ndx:]
+        if u_signs is not None:
+            J_u *= u_signs[:, :, None]
+        if near_upper is not None and near_lower is not None:
+            J_u[near_upper] = -dnext[:, npert + ndx :][near_upper] / eps
+            J_u[near_lower] = dnext[:, ndx:npert][near_lower] / eps
         J = np.swapaxes(J, 1, 2)  # [T, ndx, npert]
         return np.ascontiguousarray(J[:, :, :ndx]), np.ascontiguousarray(J[:, :, ndx:])
 
