@@ -28,6 +28,7 @@ from __future__ import annotations
 import argparse
 import io
 import json
+import sys
 import time
 from collections.abc import Sequence
 from pathlib import Path
@@ -87,6 +88,8 @@ def load_model(args: argparse.Namespace) -> Any:
         spec = importlib.util.spec_from_file_location("train_mpc_gps", Path(__file__).with_name("train_mpc_gps.py"))
         assert spec is not None and spec.loader is not None
         script = importlib.util.module_from_spec(spec)
+        # dataclasses resolve the script's string annotations through sys.modules, so it must be registered.
+        sys.modules[spec.name] = script
         spec.loader.exec_module(script)
         source: Any = io.BytesIO(script.RunCheckpoint.read(args.checkpoint / script.CHECKPOINT_FILE).model_zip)
     else:

@@ -107,3 +107,18 @@ def test_the_script_diagnoses_a_saved_model(tmp_path: Path) -> None:
     for section in ("training_labels", "held_out_labels", "training_labels_last_5_iterations"):
         assert all(np.isfinite(v) for v in result[section].values())
     assert result["nearest_label_distance"]["held_out_median"] >= 0.0
+
+
+def test_the_last_policy_of_a_run_folder_loads_from_its_checkpoint() -> None:
+    """``--checkpoint``: the script imports train_mpc_gps.py to read the committed long run's checkpoint (its
+    dataclasses need the module registered) and rebuilds the model with its label buffer."""
+    import argparse
+
+    source = ROOT / "benchmarks" / "results" / "gps" / "walker2d_long_seed0"
+    if not (source / "checkpoint.zip").is_file():
+        pytest.skip("no committed long run")
+    args = argparse.Namespace(checkpoint=source, model=None, env="Walker2d-v5", executor="serial", workers=1)
+    model = script.load_model(args)
+    assert model.iteration >= 11
+    assert model.labels is not None and len(model.labels) > 1000
+    assert np.all(np.isfinite(model.policy.mean_numpy(model.labels.obs[:10])))
