@@ -83,6 +83,28 @@ def test_bad_input_is_named() -> None:
         small_model(lambda_init=2.0, lambda_max=1.0)
     with pytest.raises(ValueError, match="kl_target"):
         small_model(kl_target=0.0)
+    with pytest.raises(ValueError, match="guiding_std_floor"):
+        small_model(guiding_std_floor=-0.1)
+
+
+def test_the_guiding_term_floors_a_collapsed_policy_std_and_the_labels_stay_bounded() -> None:
+    """A policy std of 1e-6 would make ``-lambda log pi`` 1e12 times more curved than a unit cost: the floor
+    caps the term's precision at ``1 / (floor * half range)^2``, and so the teacher's label precisions."""
+    model = small_model(lambda_init=1.0, lambda_max=1.0)
+    model.learn(1)
+    half = model._half_control_range()  # InvertedPendulum: [-3, 3]
+    wide = 0.5 * half
+    model.policy.set_action_std(wide)
+    np.testing.assert_allclose(model.guiding_precision(), np.diag(1.0 / wide**2))  # above the floor: the policy's
+    model.policy.set_action_std(1e-6)
+    np.testing.assert_allclose(model.guiding_precision(), np.diag(1.0 / (0.05 * half) ** 2))
+    np.testing.assert_array_equal(model._label_job(1, 0.0).penalty_precision, model.guiding_precision())
+    floored = model.label_episodes([1000], iteration=1, beta=0.0).episodes[0].precision
+    model.guiding_std_floor = 0.0
+    np.testing.assert_allclose(model.guiding_precision(), np.diag([1e12]))
+    unfloored = model.label_episodes([1000], iteration=1, beta=0.0).episodes[0].precision
+    # The cost's own curvature over the temperature plus at most lambda / (0.05 * 3)^2 = 44.4, against 1e12.
+    assert np.max(floored) < 1e6 < 1e10 < np.min(unfloored)
 
 
 # ---------------------------------------------------------------------------------------------- the iteration

@@ -121,6 +121,8 @@ class LabelJob:
     :param policy: the current policy (the guiding term's mean and covariance, and the mixed-in actions).
     :param penalty_weight: ``temperature * lambda``, the weight of the guiding term in the unscaled cost the
         teacher plans (:func:`~sb3_gps.trajopt.teacher.guiding_penalty`).
+    :param penalty_precision: the guiding term's ``Sigma_pi^{-1}`` ``[nu, nu]``: the policy's, with its std
+        floored by the algorithm (:attr:`MPCGuidedGPS.guiding_std_floor <sb3_gps.algos.mpc_guided.MPCGuidedGPS>`).
     :param beta: the probability of executing the teacher's action (else the policy's).
     :param noise_scale: std of the exploration noise added to every executed action ``[nu]``.
     :param horizon: the longest episode, in steps.
@@ -134,6 +136,7 @@ class LabelJob:
     teacher_settings: TeacherSettings
     policy: GaussianMlpPolicy
     penalty_weight: float
+    penalty_precision: Array
     beta: float
     noise_scale: Array
     horizon: int
@@ -261,7 +264,7 @@ def run_episode(
 
         penalty = guiding_penalty(
             job.penalty_weight,
-            np.linalg.inv(policy.action_covariance()),
+            job.penalty_precision,
             mean,
             mean_and_jacobian,
             dynamics.state_add,

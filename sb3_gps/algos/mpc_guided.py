@@ -145,6 +145,12 @@ class MPCGuidedGPS(GuidedPolicySearch):
     :param mixing: DAgger's schedule of the teacher's probability ``beta_k``.
     :param exploration_std: std of the Gaussian noise added to every executed action, as a fraction of half
         the control range (default 0.05; the teacher's robustness is measured with the same noise).
+    :param guiding_std_floor: least policy std in the teacher's ``-lambda log pi`` term, as a fraction of half
+        the control range (default 0.05, the exploration noise's). The policy's std is the closed form of its
+        labels' precisions, and those include this term's curvature ``lambda / sigma^2``; without a floor the
+        two feed each other (on the Walker2d-v5 long run sigma fell from 0.02 to 1e-4, and the term grew about
+        10^3 times more curved than the cost, so that the teacher copied the policy). The policy itself keeps
+        its fitted std. 0: no floor.
     :param lambda_init: initial weight of ``-log pi`` in the teacher's cost (default 1e-3: the first mixed
         iteration's teacher is nearly the plain one).
     :param dual_step_size: ``eta``: the largest change of ``log2 lambda`` per iteration (default 1: at most a
@@ -184,6 +190,7 @@ class MPCGuidedGPS(GuidedPolicySearch):
         resample_conditions: bool = True,
         mixing: MixingSchedule | None = None,
         exploration_std: float = 0.05,
+        guiding_std_floor: float = 0.05,
         lambda_init: float = 1e-3,
         dual_step_size: float = 1.0,
         kl_target: float = 2.0,
@@ -199,6 +206,8 @@ class MPCGuidedGPS(GuidedPolicySearch):
                 raise ValueError(f"MPCGuidedGPS plans from the env's reset states; {name} is not supported")
         if exploration_std < 0.0 or not np.isfinite(exploration_std):
             raise ValueError(f"exploration_std must be finite and >= 0, got {exploration_std}")
+        if guiding_std_floor < 0.0 or not np.isfinite(guiding_std_floor):
+            raise ValueError(f"guiding_std_floor must be finite and >= 0, got {guiding_std_floor}")
         if not (0.0 < lambda_min <= lambda_init <= lambda_max) or dual_step_size < 0.0 or not kl_target > 0.0:
             raise ValueError(
                 "need 0 < lambda_min <= lambda_init <= lambda_max, dual_step_size >= 0 and kl_target > 0; got "
@@ -222,6 +231,7 @@ class MPCGuidedGPS(GuidedPolicySearch):
         self.resample_conditions = bool(resample_conditions)
         self.mixing = MixingSchedule() if mixing is None else mixing
         self.exploration_std = float(exploration_std)
+        self.guiding_std_floor = float(guiding_std_floor)
         self.lam = float(lambda_init)
         self.dual_step_size = float(dual_step_size)
         self.kl_target = float(kl_target)
@@ -313,12 +323,22 @@ class MPCGuidedGPS(GuidedPolicySearch):
             policy=self.policy,
             # -lambda log pi in the units of the unscaled cost the teacher plans (see teacher()).
             penalty_weight=self.lam * self.temperature,
+            penalty_precision=self.guiding_precision(),
             beta=float(beta),
             noise_scale=self.exploration_std * self._half_control_range(),
             horizon=self.horizon,
             root_seed=self.label_seed,
             iteration=int(iteration),
         )
+
+    def guiding_precision(self) -> np.ndarray:
+        """The ``Sigma_pi^{-1}`` of the teacher's ``-lambda log pi`` term: the policy's diagonal covariance, its
+        std floored at ``guiding_std_floor`` of half the control range.
+
+        :return: ``[nu, nu]``.
+        """
+        std = np.maximum(self.policy.action_std(), self.guiding_std_floor * self._half_control_range())
+        return np.diag(1.0 / std**2)
 
     def label_conditions(self, iteration: int, beta: float) -> LabelBatch:
         """Iteration ``iteration``'s labelled episodes, one task per condition on :attr:`label_executor`, with
