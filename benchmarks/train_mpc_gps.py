@@ -79,6 +79,7 @@ from sb3_gps.bench.checkpoint import RestoreRandomStates, capture_random_states
 if TYPE_CHECKING:
     from sb3_gps import MPCGuidedGPS
     from sb3_gps.bench.callbacks import EvalWriters
+    from sb3_gps.bench.config import MPCSettings
     from sb3_gps.callbacks import KeepBestPolicy
 
 CHECKPOINT_FILE = "checkpoint.zip"
@@ -172,6 +173,22 @@ class TrainingSettings:
     hidden: tuple[int, ...] = (64, 64)
     policy_fit_iterations: int = 100
     selection_steps: int = 1000
+
+    def mpc_settings(self) -> MPCSettings:
+        """The teacher and DAgger settings in the benchmark's own type, which builds the teacher."""
+        from sb3_gps.bench.config import MPCSettings
+
+        return MPCSettings(
+            teacher_horizon=self.teacher_horizon,
+            iterations_per_replan=self.iterations_per_replan,
+            replan_every=self.replan_every,
+            initial_iterations=self.initial_iterations,
+            teacher_tolerance=self.teacher_tolerance,
+            warm_start_mu=self.teacher_warm_start_mu,
+            exploration_std=self.exploration_std,
+            beta_decay=self.beta_decay,
+            dual_step_size=self.dual_step_size,
+        )
 
     def to_json(self) -> dict[str, Any]:
         """The settings as JSON values (``hidden`` as a list)."""
@@ -731,27 +748,17 @@ def build_model(settings: TrainingSettings, out: Path, resources: Resources, ver
     :return: the model.
     """
     from sb3_gps import MPCGuidedGPS
-    from sb3_gps.algos.mpc_guided import MixingSchedule
-    from sb3_gps.trajopt.ilqg import ILQGSettings
-    from sb3_gps.trajopt.teacher import TeacherSettings
 
-    teacher = TeacherSettings(
-        horizon=settings.teacher_horizon,
-        iterations_per_replan=settings.iterations_per_replan,
-        ilqg_settings=ILQGSettings(tol_rel_cost=settings.teacher_tolerance),
-        warm_start_mu=settings.teacher_warm_start_mu,
-        replan_every=settings.replan_every,
-        initial_iterations=settings.initial_iterations,
-    )
+    mpc = settings.mpc_settings()
     return MPCGuidedGPS(
         "MlpPolicy",
         settings.env,
-        teacher_settings=teacher,
+        teacher_settings=mpc.teacher_settings(),
         n_conditions=settings.conditions,
         horizon=settings.horizon,
-        exploration_std=settings.exploration_std,
-        mixing=MixingSchedule(decay=settings.beta_decay),
-        dual_step_size=settings.dual_step_size,
+        exploration_std=mpc.exploration_std,
+        mixing=mpc.mixing(),
+        dual_step_size=mpc.dual_step_size,
         policy_kwargs={"net_arch": list(settings.hidden)},
         policy_fit_iterations=settings.policy_fit_iterations,
         n_threads=resources.threads,

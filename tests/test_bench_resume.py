@@ -191,6 +191,41 @@ def test_the_mpcgps_builder_passes_the_typed_settings(tmp_path: Path) -> None:
     default.close_executor()
 
 
+def test_the_long_run_script_builds_its_teacher_through_the_benchmarks_settings() -> None:
+    """train_mpc_gps.py's settings map onto MPCSettings field by field, so both build the same teacher."""
+    spec = importlib.util.spec_from_file_location("train_mpc_gps_teacher", ROOT / "benchmarks" / "train_mpc_gps.py")
+    assert spec is not None and spec.loader is not None
+    script: ModuleType = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = script
+    spec.loader.exec_module(script)
+    settings = script.TrainingSettings(
+        teacher_horizon=12,
+        iterations_per_replan=3,
+        teacher_tolerance=1e-3,
+        teacher_warm_start_mu=1e-2,
+        replan_every=4,
+        initial_iterations=7,
+        exploration_std=0.1,
+        beta_decay=0.25,
+        dual_step_size=0.3,
+    )
+    mpc = settings.mpc_settings()
+    assert mpc == MPCSettings(
+        teacher_horizon=12,
+        iterations_per_replan=3,
+        replan_every=4,
+        initial_iterations=7,
+        teacher_tolerance=1e-3,
+        warm_start_mu=1e-2,
+        exploration_std=0.1,
+        beta_decay=0.25,
+        dual_step_size=0.3,
+    )
+    t = mpc.teacher_settings()
+    assert (t.horizon, t.iterations_per_replan, t.replan_every, t.initial_iterations) == (12, 3, 4, 7)
+    assert (t.ilqg_settings.tol_rel_cost, t.warm_start_mu, mpc.mixing().decay) == (1e-3, 1e-2, 0.25)
+
+
 # ---------------------------------------------------------------------- SB3
 def test_an_interrupted_ppo_run_resumes_from_its_checkpoint(tmp_path: Path) -> None:
     budget = Budget(wall_minutes=None, sim_steps=3 * 4096)  # Swimmer's PPO: 4 envs x 1024 steps a rollout

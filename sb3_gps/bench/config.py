@@ -9,7 +9,11 @@ from __future__ import annotations
 
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Literal
+from typing import TYPE_CHECKING, Literal
+
+if TYPE_CHECKING:
+    from sb3_gps.algos.mpc_guided import MixingSchedule
+    from sb3_gps.trajopt.teacher import TeacherSettings
 
 
 @dataclass(frozen=True)
@@ -150,6 +154,31 @@ class MPCSettings:
     dual_step_size: float = 1.0
     executor: Literal["serial", "process", "ray"] = "serial"
     workers: int | None = None
+
+    def teacher_settings(self) -> TeacherSettings:
+        """The replanning teacher these settings describe.
+
+        :return: the teacher's settings, for ``MPCGuidedGPS(teacher_settings=...)``.
+        """
+        from sb3_gps.trajopt.ilqg import ILQGSettings
+        from sb3_gps.trajopt.teacher import TeacherSettings
+
+        # Without a tolerance the windows keep the iLQG defaults MPCGuidedGPS plans with when given no teacher.
+        ilqg = ILQGSettings() if self.teacher_tolerance is None else ILQGSettings(tol_rel_cost=self.teacher_tolerance)
+        return TeacherSettings(
+            horizon=self.teacher_horizon,
+            iterations_per_replan=self.iterations_per_replan,
+            ilqg_settings=ilqg,
+            warm_start_mu=self.warm_start_mu,
+            replan_every=self.replan_every,
+            initial_iterations=self.initial_iterations,
+        )
+
+    def mixing(self) -> MixingSchedule:
+        """DAgger's mixing schedule these settings describe (``MPCGuidedGPS(mixing=...)``)."""
+        from sb3_gps.algos.mpc_guided import MixingSchedule
+
+        return MixingSchedule(decay=self.beta_decay)
 
 
 @dataclass(frozen=True)

@@ -404,27 +404,13 @@ def _build_sac(run: RunSpec, tensorboard_log: str | None) -> BaseAlgorithm:
 
 
 def _build_mpcgps(run: RunSpec, tensorboard_log: str | None) -> BaseAlgorithm:
-    from sb3_gps.algos.mpc_guided import MixingSchedule
-    from sb3_gps.trajopt.ilqg import ILQGSettings
-    from sb3_gps.trajopt.teacher import TeacherSettings
-
     m = run.gps.mpc
-    # ILQGSettings() without a tolerance: the windows' iLQG settings MPCGuidedGPS uses without teacher settings.
-    ilqg = ILQGSettings() if m.teacher_tolerance is None else ILQGSettings(tol_rel_cost=m.teacher_tolerance)
-    teacher = TeacherSettings(
-        horizon=m.teacher_horizon,
-        iterations_per_replan=m.iterations_per_replan,
-        ilqg_settings=ilqg,
-        warm_start_mu=m.warm_start_mu,
-        replan_every=m.replan_every,
-        initial_iterations=m.initial_iterations,
-    )
     return MPCGuidedGPS(
         "MlpPolicy",
         run.env_id,
-        teacher_settings=teacher,
+        teacher_settings=m.teacher_settings(),
         exploration_std=m.exploration_std,
-        mixing=MixingSchedule(decay=m.beta_decay),
+        mixing=m.mixing(),
         dual_step_size=m.dual_step_size,
         executor=m.executor,
         n_workers=m.workers,
