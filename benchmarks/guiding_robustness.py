@@ -16,12 +16,16 @@ for controls that the Newton step would push past a bound) and the *free-set* ga
 the nominal in which only controls that sit at a bound with the gradient pointing outward are clamped
 (:func:`~sb3_gps.trajopt.backward_pass.backward_pass` with ``feedforward=False``). ``--tracking`` adds
 TVLQR tracking gains (:func:`tracking_gains`): the same free-set recursion on a diagonal cost of every state
-deviation, the classic way to hold a nominal trajectory.
+deviation, the classic way to hold a nominal trajectory; ``--tracking-groups`` weights a planar model's
+coordinate groups separately (:func:`tracking_weights`), the forward position included, so that a lagging
+sample is pulled back into step with the nominal's foot contacts.
 
 On the thesis models (``sb3_gps/ThesisHopper-v0``, ``sb3_gps/ThesisWalker2d-v0``) the samples also carry
 the env's motor noise (``MujocoDynamics.draw_motor_noise``, as the GPS classes' sample rollouts; off with
 ``--no-motor-noise``), and every sample's total cost is reported beside its health: the mean and the
-``+-2 sigma`` band over the samples, and the nominal's own cost (the "initial example"). ``--ground`` adds
+``+-2 sigma`` band over the samples, and the nominal's own cost (the "initial example"); ``--motor-scale``
+scales that noise for a sweep, and ``--contacts`` sets every geom's contact parameters as ``bench_planning.py``
+does. ``--ground`` adds
 :class:`~sb3_gps.costs.ground.GroundPenetrationCost` to the cost and ``--cost`` overrides
 ``LocomotionCost.for_env``'s arguments, as in ``bench_planning.py``, whose ``--save`` file ``--load-plan``
 reads (its soft controller, at the planner's temperature, is scaled here as the GPS classes scale it).
@@ -107,6 +111,27 @@ def main() -> None:
         "W_POS |dq|^2 + W_VEL |dv|^2 + R |du|^2 on the nominal's linearization (forward position free); "
         "repeatable",
     )
+    p.add_argument(
+        "--tracking-groups",
+        type=float,
+        nargs=7,
+        action="append",
+        default=[],
+        metavar=("W_X", "W_ROOT", "W_JOINT", "W_VX", "W_VROOT", "W_VJOINT", "R"),
+        help="like --tracking, with a weight per group of a planar model's coordinates: the forward position, "
+        "the root's height and pitch, the joint angles, and their velocities; repeatable",
+    )
+    p.add_argument(
+        "--contacts",
+        type=float,
+        nargs=7,
+        default=None,
+        metavar="X",
+        help="solref (2) and solimp (5) set on every geom, as bench_planning.py --contacts",
+    )
+    p.add_argument(
+        "--motor-scale", type=float, default=1.0, help="multiply the samples' motor noise by this (a noise sweep)"
+    )
     p.add_argument("--load", type=Path, default=None)
     p.add_argument("--save", type=Path, default=None)
     p.add_argument("--out", type=Path, default=None, help="write the results as JSON here")
@@ -123,6 +148,11 @@ def main() -> None:
         model.geom_solimp[:, 0] = 0.0
         model.geom_solimp[:, 1] = 0.95
         model.geom_solimp[:, 2] = width
+    if args.contacts is not None:
+        from sb3_gps.envs.thesis_models import ContactSmoothing
+
+        c = args.contacts
+        ContactSmoothing((c[0], c[1]), (c[2], c[3], c[4], c[5], c[6])).apply(env.unwrapped.model)  # type: ignore[attr-defined]
     dyn = MujocoDynamics.from_env(env)
     overrides = {k: float(v) for k, v in (item.split("=", 1) for item in args.cost)}
     if args.target_velocity is not None:
@@ -181,13 +211,22 @@ def main() -> None:
         ("free_set", args.gain_scale * K_free),
     ]
     for w_pos, w_vel, r in args.tracking:
+        weights = np.r_[np.full(dyn.ndx - dyn.nv, w_pos), np.full(dyn.nv, w_vel)]
+        weights[0] = 0.0  # the forward position, which the gait is meant to change
+        feedback_laws.append((f"tracking_{w_pos:g}_{w_vel:g}_{r:g}", tracking_gains(A, B, q.U_ref, dyn, weights, r)))
+    for *groups, r in args.tracking_groups:
         feedback_laws.append(
-            (f"tracking_{w_pos:g}_{w_vel:g}_{r:g}", tracking_gains(A, B, q.U_ref, dyn, w_pos, w_vel, r))
+            (
+                "tracking_" + "_".join(f"{w:g}" for w in (*groups, r)),
+                tracking_gains(A, B, q.U_ref, dyn, tracking_weights(dyn, *groups), r),
+            )
         )
 
     rng = np.random.default_rng(0)
     noise = rng.standard_normal((args.samples, T, dyn.nu))
     motor = None if args.no_motor_noise else dyn.draw_motor_noise(np.random.default_rng(1), args.samples, T)
+    if motor is not None:
+        motor = args.motor_scale * motor
 
     def cost_stats(X: np.ndarray, U: np.ndarray) -> dict[str, float]:
         totals = np.sum(cost.value(X, U), axis=-1)
@@ -199,6 +238,8 @@ def main() -> None:
     result: dict[str, object] = {
         "env": args.env,
         "soften_contacts": args.soften_contacts,
+        "contacts": args.contacts,
+        "motor_scale": args.motor_scale,
         "T": T,
         "plan_seconds": plan_s,
         "nominal_healthy_steps": int(nominal),
@@ -249,30 +290,50 @@ def main() -> None:
             print(f"{key:28s} {value}")
 
 
-def tracking_gains(
-    A: np.ndarray, B: np.ndarray, U: np.ndarray, dyn: Any, w_pos: float, w_vel: float, r: float
+def tracking_weights(
+    dyn: Any, w_x: float, w_root: float, w_joint: float, w_vx: float, w_vroot: float, w_vjoint: float
 ) -> np.ndarray:
+    """The diagonal of a tracking cost on a planar model's tangent state, by group of coordinates.
+
+    The planar hopper and walker have ``qpos = (x, z, pitch, joints...)`` and ``qvel`` alike. Weighting the
+    forward position keeps a time-indexed law in step with its nominal: a sample that lags behind it meets its
+    foot contacts late, which the law's time index cannot know.
+
+    :param dyn: the dynamics (its ``nq``, ``nv``, ``ndx``).
+    :param w_x: the forward position's weight.
+    :param w_root: the root height's and pitch's.
+    :param w_joint: the joint angles'.
+    :param w_vx: the forward velocity's.
+    :param w_vroot: the root's vertical and pitch velocities'.
+    :param w_vjoint: the joint velocities'.
+    :return: the weights ``[ndx]``.
+    :raises ValueError: for a model that is not planar (a free joint, or fewer than 3 root coordinates).
+    """
+    if dyn.nq != dyn.nv or dyn.nq < 3:
+        raise ValueError(f"tracking groups need a planar model (nq == nv >= 3), got nq={dyn.nq}, nv={dyn.nv}")
+    joints = dyn.nq - 3
+    return np.r_[w_x, w_root, w_root, np.full(joints, w_joint), w_vx, w_vroot, w_vroot, np.full(joints, w_vjoint)]
+
+
+def tracking_gains(A: np.ndarray, B: np.ndarray, U: np.ndarray, dyn: Any, weights: np.ndarray, r: float) -> np.ndarray:
     """TVLQR gains that hold the nominal: the free-set LQR of a diagonal tracking cost on the linearization.
 
     The locomotion cost is flat in most of the state inside the health ranges (only velocity, height and pitch
     are penalized), so the LQR of its local expansion has no reason to correct a leg's phase or a joint's drift
-    until it shows in those terms; the tracking cost penalizes every tangent coordinate but the forward position
-    (which the gait is meant to change).
+    until it shows in those terms; the tracking cost penalizes the tangent coordinates directly.
 
     :param A: state Jacobians ``[T, ndx, ndx]`` along the nominal.
     :param B: control Jacobians ``[T, ndx, nu]``.
     :param U: the nominal's controls ``[T, nu]`` (for the free set at the control bounds).
-    :param dyn: the dynamics (its ``ndx``, ``nv``, ``nu`` and ``control_bounds``).
-    :param w_pos: weight of the position (and orientation) deviations.
-    :param w_vel: weight of the velocity deviations.
+    :param dyn: the dynamics (its ``ndx``, ``nu`` and ``control_bounds``).
+    :param weights: the tracking cost's diagonal ``[ndx]`` (:func:`tracking_weights`).
     :param r: weight of the control deviations.
     :return: the gains ``[T, nu, ndx]``.
     """
     from sb3_gps.trajopt import backward_pass
 
     T, ndx, nu = U.shape[0], dyn.ndx, dyn.nu
-    Q = np.diag(np.r_[np.full(ndx - dyn.nv, w_pos), np.full(dyn.nv, w_vel)])
-    Q[0, 0] = 0.0
+    Q = np.diag(np.asarray(weights, dtype=np.float64))
     held = backward_pass(
         A,
         B,
