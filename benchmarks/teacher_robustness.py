@@ -21,6 +21,7 @@ import json
 import logging
 import platform
 import time
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -28,7 +29,20 @@ import gymnasium as gym
 import numpy as np
 
 
-def run_seed(env_id: str, seed: int, steps: int, sigma: float, teacher: Any) -> dict[str, Any]:
+def make_env(env_id: str, steps: int, contacts: Sequence[float] | None) -> gym.Env[Any, Any]:
+    """The env, with ``contacts`` (solref and solimp, 7 numbers) set on every geom if given."""
+    env = gym.make(env_id, max_episode_steps=steps)
+    if contacts is not None:
+        from sb3_gps.envs.thesis_models import ContactSmoothing
+
+        c = contacts
+        ContactSmoothing((c[0], c[1]), (c[2], c[3], c[4], c[5], c[6])).apply(env.unwrapped.model)  # type: ignore[attr-defined]
+    return env
+
+
+def run_seed(
+    env_id: str, seed: int, steps: int, sigma: float, teacher: Any, contacts: Sequence[float] | None = None
+) -> dict[str, Any]:
     """One episode of the teacher on the true env from reset seed ``seed``.
 
     :param env_id: the env id.
@@ -36,9 +50,11 @@ def run_seed(env_id: str, seed: int, steps: int, sigma: float, teacher: Any) -> 
     :param steps: episode length limit.
     :param sigma: exploration noise std as a fraction of half the control range.
     :param teacher: a :class:`~sb3_gps.trajopt.teacher.ReplanningTeacher` for this env.
+    :param contacts: the contact parameters the teacher plans with, set on the true env too (``None``: the
+        model's).
     :return: the episode's statistics.
     """
-    env = gym.make(env_id, max_episode_steps=steps)
+    env = make_env(env_id, steps, contacts)
     env.reset(seed=seed)
     d = env.unwrapped.data  # type: ignore[attr-defined]
     lo, hi = env.action_space.low, env.action_space.high
@@ -71,8 +87,11 @@ def run_seed(env_id: str, seed: int, steps: int, sigma: float, teacher: Any) -> 
     label_wall = time.perf_counter() - t1
     # Why an episode ended: the env's health check reads qpos[1] (height) and qpos[2] (pitch) on the planar
     # walkers, and every entry of state_vector()[2:] on Hopper.
-    final = {"height": float(d.qpos[1]), "pitch": float(d.qpos[2]), "max_abs_state": float(np.max(np.abs(
-        np.concatenate([d.qpos[2:], d.qvel]))))}
+    final = {
+        "height": float(d.qpos[1]),
+        "pitch": float(d.qpos[2]),
+        "max_abs_state": float(np.max(np.abs(np.concatenate([d.qpos[2:], d.qvel])))),
+    }
     env.close()
     tm = teacher.timings
     per = tm.per_replan()
@@ -116,6 +135,8 @@ def summarize(rows: list[dict[str, Any]], steps: int) -> dict[str, Any]:
 
 
 def main() -> None:
+    from sb3_gps.costs import LocomotionCost
+    from sb3_gps.costs.ground import GroundPenetrationCost
     from sb3_gps.trajopt.ilqg import ILQGSettings
     from sb3_gps.trajopt.teacher import ReplanningTeacher, TeacherSettings
 
@@ -131,15 +152,36 @@ def main() -> None:
     p.add_argument("--tol", type=float, default=1e-2, help="tol_rel_cost of each window's iLQG")
     p.add_argument("--final-linearization", action="store_true")
     p.add_argument(
-        "--warm-start-mu", type=float, default=TeacherSettings.warm_start_mu,
+        "--warm-start-mu",
+        type=float,
+        default=TeacherSettings.warm_start_mu,
         help="TeacherSettings.warm_start_mu: mu of each replanned window's first backward pass",
     )
     p.add_argument("--threads", type=int, default=1, help="MuJoCo simulation threads of the teacher")
     p.add_argument(
-        "--cost", nargs="*", default=[], metavar="NAME=VALUE",
+        "--cost",
+        nargs="*",
+        default=[],
+        metavar="NAME=VALUE",
         help="LocomotionCost.for_env overrides, e.g. target_velocity=2",
     )
     p.add_argument("--fd-fresh-steps", type=int, default=None, help="TeacherSettings.fd_fresh_steps")
+    p.add_argument(
+        "--contacts",
+        type=float,
+        nargs=7,
+        default=None,
+        metavar="X",
+        help="solref (2) and solimp (5) set on every geom of the teacher's model and the true env",
+    )
+    p.add_argument(
+        "--ground",
+        type=float,
+        nargs=3,
+        default=None,
+        metavar=("WEIGHT", "ALLOWANCE", "BOUND"),
+        help="add a GroundPenetrationCost with these parameters to the teacher's cost",
+    )
     p.add_argument("--out", type=Path, default=None)
     args = p.parse_args()
     logging.basicConfig(level=logging.WARNING, format="%(asctime)s %(name)s: %(message)s")
@@ -155,7 +197,13 @@ def main() -> None:
         warm_start_mu=args.warm_start_mu,
         fd_fresh_steps=args.fd_fresh_steps,
     )
-    teacher = ReplanningTeacher.for_env(args.env, settings, n_threads=args.threads, **overrides)
+    planned = make_env(args.env, args.steps, args.contacts)
+    cost: Any = LocomotionCost.for_env(args.env, **overrides)
+    if args.ground is not None:
+        weight, allowance, bound = args.ground
+        model = planned.unwrapped.model  # type: ignore[attr-defined]
+        cost = cost + GroundPenetrationCost(model, weight=weight, allowance=allowance, bound=bound)
+    teacher = ReplanningTeacher.for_env(planned, settings, n_threads=args.threads, cost=cost)
     config = {
         "env": args.env,
         "sigma": args.sigma,
@@ -173,11 +221,13 @@ def main() -> None:
         },
         "cost": repr(teacher.cost),
         "cost_overrides": overrides,
+        "contacts": args.contacts,
+        "ground": args.ground,
         "machine": f"{platform.node()} (shared by other agents: timings are lower bounds on speed)",
     }
     rows: list[dict[str, Any]] = []
     for seed in range(args.seeds[0], args.seeds[1] + 1):
-        row = run_seed(args.env, seed, args.steps, args.sigma, teacher)
+        row = run_seed(args.env, seed, args.steps, args.sigma, teacher, args.contacts)
         rows.append(row)
         pr = row["per_replan_s"]
         print(

@@ -151,6 +151,8 @@ class TrainingSettings:
     :param initial_iterations: iLQG iterations of each episode's first window.
     :param exploration_std: exploration noise, as a fraction of half the control range.
     :param beta_decay: DAgger's mixing decay per iteration.
+    :param beta_minimum: the floor of DAgger's mixing probability (0: the policy eventually drives alone; a
+        floor keeps the teacher in every episode, so that episodes reach the states after the policy's falls).
     :param dual_step_size: the largest change of ``log2 lambda`` per iteration.
     :param hidden: the policy's hidden layer sizes.
     :param policy_fit_iterations: L-BFGS iterations per policy fit.
@@ -169,6 +171,7 @@ class TrainingSettings:
     initial_iterations: int = 50
     exploration_std: float = 0.05
     beta_decay: float = 0.5
+    beta_minimum: float = 0.0
     dual_step_size: float = 0.1
     hidden: tuple[int, ...] = (64, 64)
     policy_fit_iterations: int = 100
@@ -187,6 +190,7 @@ class TrainingSettings:
             warm_start_mu=self.teacher_warm_start_mu,
             exploration_std=self.exploration_std,
             beta_decay=self.beta_decay,
+            beta_minimum=self.beta_minimum,
             dual_step_size=self.dual_step_size,
         )
 
@@ -203,6 +207,8 @@ class TrainingSettings:
         :raises ResumeError: if a setting is missing or unknown.
         """
         names = {f.name for f in dataclasses.fields(cls)}
+        # Checkpoints written before the mixing floor existed ran without one.
+        values = {"beta_minimum": 0.0, **values}
         if set(values) != names:
             raise ResumeError(
                 f"the checkpoint's settings {sorted(values)} are not this script's {sorted(names)} (another version?)"
@@ -948,6 +954,7 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     p.add_argument("--initial-iterations", type=int, default=defaults.initial_iterations)
     p.add_argument("--exploration-std", type=float, default=defaults.exploration_std)
     p.add_argument("--beta-decay", type=float, default=defaults.beta_decay)
+    p.add_argument("--beta-minimum", type=float, default=defaults.beta_minimum, help="floor of DAgger's beta")
     p.add_argument("--dual-step-size", type=float, default=defaults.dual_step_size)
     p.add_argument("--hidden", type=int, nargs="+", default=list(defaults.hidden))
     p.add_argument("--policy-fit-iterations", type=int, default=defaults.policy_fit_iterations)

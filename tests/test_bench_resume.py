@@ -4,6 +4,7 @@ every point once; MPCGuidedGPS continues bit for bit. Tiny budgets (seconds)."""
 
 from __future__ import annotations
 
+import dataclasses
 import importlib.util
 import json
 import sys
@@ -207,6 +208,7 @@ def test_the_long_run_script_builds_its_teacher_through_the_benchmarks_settings(
         initial_iterations=7,
         exploration_std=0.1,
         beta_decay=0.25,
+        beta_minimum=0.2,
         dual_step_size=0.3,
     )
     mpc = settings.mpc_settings()
@@ -219,11 +221,17 @@ def test_the_long_run_script_builds_its_teacher_through_the_benchmarks_settings(
         warm_start_mu=1e-2,
         exploration_std=0.1,
         beta_decay=0.25,
+        beta_minimum=0.2,
         dual_step_size=0.3,
     )
     t = mpc.teacher_settings()
     assert (t.horizon, t.iterations_per_replan, t.replan_every, t.initial_iterations) == (12, 3, 4, 7)
-    assert (t.ilqg_settings.tol_rel_cost, t.warm_start_mu, mpc.mixing().decay) == (1e-3, 1e-2, 0.25)
+    assert (t.ilqg_settings.tol_rel_cost, t.warm_start_mu) == (1e-3, 1e-2)
+    assert (mpc.mixing().decay, mpc.mixing().minimum, mpc.mixing().beta(10)) == (0.25, 0.2, 0.2)
+    # A checkpoint written before the mixing floor existed resumes as a run without one.
+    old = settings.to_json()
+    del old["beta_minimum"]
+    assert script.TrainingSettings.from_json(old) == dataclasses.replace(settings, beta_minimum=0.0)
 
 
 # ---------------------------------------------------------------------- SB3

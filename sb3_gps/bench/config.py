@@ -138,6 +138,7 @@ class MPCSettings:
     :param warm_start_mu: the first ``mu`` of every replanning after an episode's first.
     :param exploration_std: exploration noise, as a fraction of half the control range.
     :param beta_decay: DAgger's mixing decay per iteration.
+    :param beta_minimum: the floor of DAgger's mixing probability (0: the policy eventually drives alone).
     :param dual_step_size: the largest change of ``log2 lambda`` per iteration.
     :param executor: where the labelled episodes run (the same labels on each).
     :param workers: worker processes or Ray CPUs of a parallel executor, or ``None`` for its default.
@@ -151,6 +152,7 @@ class MPCSettings:
     warm_start_mu: float = 1e-3
     exploration_std: float = 0.05
     beta_decay: float = 0.5
+    beta_minimum: float = 0.0
     dual_step_size: float = 1.0
     executor: Literal["serial", "process", "ray"] = "serial"
     workers: int | None = None
@@ -178,7 +180,7 @@ class MPCSettings:
         """DAgger's mixing schedule these settings describe (``MPCGuidedGPS(mixing=...)``)."""
         from sb3_gps.algos.mpc_guided import MixingSchedule
 
-        return MixingSchedule(decay=self.beta_decay)
+        return MixingSchedule(decay=self.beta_decay, minimum=self.beta_minimum)
 
 
 @dataclass(frozen=True)
