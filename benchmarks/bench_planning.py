@@ -185,8 +185,7 @@ def main() -> None:
     if args.contacts is not None:
         from sb3_gps.envs.thesis_models import ContactSmoothing
 
-        c = args.contacts
-        contacts = ContactSmoothing((c[0], c[1]), (c[2], c[3], c[4], c[5], c[6]))
+        contacts = ContactSmoothing.from_values(args.contacts)
     cost_overrides = {k: float(v) for k, v in (item.split("=", 1) for item in args.cost)}
     print(f"{'env':<28}{'T':>5}{'plan s':>9}{'lin s':>8}{'ratio':>8}{'healthy':>9}{'v_x':>7}{'v*':>6}"
           f"{'(cost v*)':>10}{'MPC s':>7}{'refine s':>9}{'pen cm':>8}")

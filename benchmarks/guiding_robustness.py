@@ -151,8 +151,7 @@ def main() -> None:
     if args.contacts is not None:
         from sb3_gps.envs.thesis_models import ContactSmoothing
 
-        c = args.contacts
-        ContactSmoothing((c[0], c[1]), (c[2], c[3], c[4], c[5], c[6])).apply(env.unwrapped.model)  # type: ignore[attr-defined]
+        ContactSmoothing.from_values(args.contacts).apply(env.unwrapped.model)  # type: ignore[attr-defined]
     dyn = MujocoDynamics.from_env(env)
     overrides = {k: float(v) for k, v in (item.split("=", 1) for item in args.cost)}
     if args.target_velocity is not None:

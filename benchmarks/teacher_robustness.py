@@ -35,8 +35,7 @@ def make_env(env_id: str, steps: int, contacts: Sequence[float] | None) -> gym.E
     if contacts is not None:
         from sb3_gps.envs.thesis_models import ContactSmoothing
 
-        c = contacts
-        ContactSmoothing((c[0], c[1]), (c[2], c[3], c[4], c[5], c[6])).apply(env.unwrapped.model)  # type: ignore[attr-defined]
+        ContactSmoothing.from_values(contacts).apply(env.unwrapped.model)  # type: ignore[attr-defined]
     return env
 
 

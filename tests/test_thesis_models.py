@@ -10,7 +10,7 @@ from gymnasium.utils.env_checker import check_env
 
 import sb3_gps  # noqa: F401  (registers the ids)
 from sb3_gps.dynamics import MujocoDynamics
-from sb3_gps.envs.thesis_models import SMOOTH_CONTACTS, MotorNoise
+from sb3_gps.envs.thesis_models import SMOOTH_CONTACTS, ContactSmoothing, MotorNoise
 
 MODELS = {
     "sb3_gps/ThesisSwimmer-v0": ("Swimmer-v5", 0.05, False),
@@ -98,3 +98,11 @@ def test_thesis_walker_cost_aims_above_the_thesis_velocity():
     env.close()
     assert LocomotionCost.for_env("Walker2d-v5").target_velocity == 1.8
     assert LocomotionCost.for_env("sb3_gps/ThesisWalker2d-v0", target_velocity=2.0).target_velocity == 2.0
+
+
+def test_contact_parameters_from_a_command_lines_seven_numbers():
+    """solref (2) then solimp (5), as the benchmarks' --contacts take them; a wrong count is refused."""
+    values = [*SMOOTH_CONTACTS.solref, *SMOOTH_CONTACTS.solimp]
+    assert ContactSmoothing.from_values(values) == SMOOTH_CONTACTS
+    with pytest.raises(ValueError, match="7 numbers, got 6"):
+        ContactSmoothing.from_values(values[:6])

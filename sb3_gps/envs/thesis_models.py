@@ -62,6 +62,19 @@ class ContactSmoothing:
     solref: tuple[float, float]
     solimp: tuple[float, float, float, float, float]
 
+    @classmethod
+    def from_values(cls, values: Sequence[float]) -> ContactSmoothing:
+        """The parameters as a command line gives them: ``solref`` (2 numbers), then ``solimp`` (5).
+
+        :param values: the 7 numbers.
+        :return: the contact parameters.
+        :raises ValueError: unless there are exactly 7 numbers.
+        """
+        v = [float(x) for x in values]
+        if len(v) != 7:
+            raise ValueError(f"contact parameters are solref (2) and solimp (5): 7 numbers, got {len(v)}")
+        return cls((v[0], v[1]), (v[2], v[3], v[4], v[5], v[6]))
+
     def apply(self, model: mujoco.MjModel) -> None:
         """Set the parameters on every geom of ``model`` (in place).
 
