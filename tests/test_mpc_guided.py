@@ -198,15 +198,20 @@ def test_policy_balances_the_pendulum_from_held_out_starts() -> None:
 
 
 @pytest.mark.slow
-def test_suite_teacher_balances_the_pendulum_under_the_default_cost() -> None:
-    """The ``vs-ppo-model`` suite's teacher on InvertedPendulum under the GPS default cost (no ``cost=``) keeps
-    the pole up from a held-out reset seed, acting on the true env with the exploration noise of training.
-    (Under the plain stock cost with the default 80-step window it fell after 10-14 steps: a zero column of
-    ``B`` at controls on their upper bound failed every backward pass, and the alive bonus is flat.)"""
+@pytest.mark.parametrize(("env_id", "min_steps"), [(PENDULUM, 300), ("InvertedDoublePendulum-v5", 150)])
+def test_suite_teacher_balances_the_pendulum_under_the_default_cost(env_id: str, min_steps: int) -> None:
+    """The ``vs-ppo-model`` suite's teacher on each pendulum under the GPS default cost (no ``cost=``) keeps
+    the pole up from a held-out reset seed, acting on the true env with the suite's exploration noise.
+    (Under the plain stock cost with the default 80-step window InvertedPendulum fell after 10-14 steps: a zero
+    column of ``B`` at controls on their upper bound failed every backward pass, and the alive bonus is flat;
+    InvertedDoublePendulum fell within 20 steps with the default teacher. With the suite's it is not robust yet,
+    so its bar is half the run: from two of seeds 1000-1003 it still falls within 20 steps, and this seed's
+    run is chaotic in the last bits of the arithmetic, 300 steps in an ad hoc script against 227 here; see
+    ``sb3_gps.bench.registry.MODEL_ALGOS``.)"""
     from sb3_gps.bench.registry import MODEL_ENV_SETTINGS
     from sb3_gps.trajopt.ilqg import ILQGSettings
 
-    gps = next(e.gps for e in MODEL_ENV_SETTINGS if e.env_id == PENDULUM)
+    gps = next(e.gps for e in MODEL_ENV_SETTINGS if e.env_id == env_id)
     assert gps is not None
     m = gps.mpc
     settings = TeacherSettings(
@@ -217,9 +222,9 @@ def test_suite_teacher_balances_the_pendulum_under_the_default_cost() -> None:
         warm_start_mu=m.warm_start_mu,
         ilqg_settings=ILQGSettings() if m.teacher_tolerance is None else ILQGSettings(tol_rel_cost=m.teacher_tolerance),
     )
-    model = MPCGuidedGPS("MlpPolicy", PENDULUM, teacher_settings=settings, n_conditions=1, n_threads=1)
+    model = MPCGuidedGPS("MlpPolicy", env_id, teacher_settings=settings, n_conditions=1, n_threads=1)
     teacher = model.teacher()
-    env = gym.make(PENDULUM)
+    env = gym.make(env_id)
     env.reset(seed=1000)
     d = env.unwrapped.data
     half = 0.5 * (env.action_space.high - env.action_space.low)
@@ -233,7 +238,7 @@ def test_suite_teacher_balances_the_pendulum_under_the_default_cost() -> None:
             break
         steps += 1
     env.close()
-    assert steps == 300
+    assert steps >= min_steps
     assert teacher.timings.fallbacks == 0
 
 

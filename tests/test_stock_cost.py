@@ -384,5 +384,17 @@ def test_default_cost_of_the_inverted_pendulum() -> None:
     expected = -R + 250.0 * X[:10, 1] ** 2 + 10.0 * X[:10, 0] ** 2 + 0.1 * U[:, 0] ** 2
     np.testing.assert_allclose(cost.value(X, U)[:10], expected, rtol=0.0, atol=1e-9)
     env.close()
-    other = default_cost("InvertedDoublePendulum-v5", n_threads=1)
-    assert isinstance(other, StockRewardCost) and other.control_regularization == 0.0 and other.barriers == ()
+
+
+def test_default_cost_of_the_double_pendulum() -> None:
+    # Its reward has no barrier and nothing on the cart's rail: the GPS default adds the rail's, as x^2.
+    cost = default_cost("InvertedDoublePendulum-v5", n_threads=1)
+    assert isinstance(cost, StockRewardCost) and cost.control_regularization == 0.0
+    assert [(b.x_index, b.lower, b.upper, b.margin) for b in cost.barriers] == [(0, -1, 1, 1)]
+    env = gym.make("InvertedDoublePendulum-v5")
+    X, U, R = env_trajectory(env, 10, seed=0)
+    np.testing.assert_allclose(cost.reward(X, U), R, rtol=0.0, atol=1e-6)
+    np.testing.assert_allclose(cost.value(X, U)[:10], -R + X[:10, 0] ** 2, rtol=0.0, atol=1e-9)
+    env.close()
+    plain = StockRewardCost("InvertedDoublePendulum-v5", n_threads=1)
+    assert plain.barriers == ()

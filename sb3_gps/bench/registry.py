@@ -547,11 +547,19 @@ MODEL_ENV_SETTINGS = (
     # "stock return" is the return of that episode. The pendulums keep the defaults (1000-step episodes,
     # MPCGuidedGPS' own default horizon; the GPS cost over the first 500 steps). InvertedPendulum's teacher
     # plans 20-step windows (0.8 s): with the default 80 (3.2 s, chosen for the walkers' landings) its plans
-    # under the default cost drop the pole within 70 steps (see MODEL_ALGOS).
+    # under the default cost drop the pole within 70 steps (see MODEL_ALGOS). InvertedDoublePendulum's
+    # teacher plans 20-step windows too, replans every step with 5 iterations, and explores with 0.02 of the
+    # half range: with the defaults (80 steps, 2 iterations every 2 steps, 0.05) it fell within 20 steps.
     EnvSettings("Reacher-v5", gps=GPSSettings(horizon=50), evaluation=EvalSettings(max_steps=50, cost_horizon=50)),
     EnvSettings("Pusher-v5", gps=GPSSettings(horizon=100), evaluation=EvalSettings(max_steps=100, cost_horizon=100)),
     EnvSettings("InvertedPendulum-v5", gps=GPSSettings(horizon=1000, mpc=MPCSettings(teacher_horizon=20))),
-    EnvSettings("InvertedDoublePendulum-v5", gps=GPSSettings(horizon=1000)),
+    EnvSettings(
+        "InvertedDoublePendulum-v5",
+        gps=GPSSettings(
+            horizon=1000,
+            mpc=MPCSettings(teacher_horizon=20, iterations_per_replan=5, replan_every=1, exploration_std=0.02),
+        ),
+    ),
 )
 """Per-env settings of ``vs-ppo-model`` and ``vs-ppo-model-sim``: each env's GPS horizon and evaluated episode
 are its stock episode."""
@@ -586,7 +594,25 @@ failed window; it is not solved: without noise, 20-step windows and a rail barri
 1000 steps (returns 9358 and 9359, seeds 1000-1001: the ceiling, about 9.36 a step), but with the noise it
 falls within 50 steps at two iterations per replanning (144 steps on seed 1000 at 20 iterations). Reacher and
 Pusher (seeds 1000-1001, stock episodes) are unchanged: Reacher -3.65 and -2.72 before and after, Pusher -33.9
-and -36.5 before, -33.9 and -35.5 after."""
+and -36.5 before, -33.9 and -35.5 after.
+
+InvertedDoublePendulum, second pass (2026-12-24, the same protocol, ad hoc script on one core, steps kept up
+out of 300). Its reward's alive bonus is a step in the tip height, the cost's only gradient toward upright is
+``(y - 2)^2``, and nothing keeps the cart off the rail's ends, where it stops and the pole falls (many falls
+end with ``|x|`` near 1). Its default cost therefore gains the rail barrier ``x^2``
+(:func:`~sb3_gps.costs.stock.default_cost`). With it and 20-step windows, seeds 1000-1001: noise 0, 2
+iterations every step: 300 and 300; noise 0.05: 13 and 22 (5 iterations: 49 and 43); noise 0.02, 2
+iterations: 119 and 184. Noise 0.02 and 5 iterations every step (the suite's setting), seeds 1000-1005: 300,
+300, 16, 15, 271, 119, at about 7 labelled states a second. Worse on seeds 1000-1003, 150 or 300 steps: 40-step
+windows (9 and 10 on seeds 1002-1003 even without noise), a rail weight of 10 or 100, replanning every 2
+steps, barriers on the hinge angles, on the cart's velocity or on the hinge velocities (the last fell within
+20 steps on all four), and a barrier on the tip height below 1.2 or 1.1 (weight 10 or 100: within 16 steps).
+Control terms were no better: ``0.01 |u|^2`` gave 300, 12, 149, 144, and ``0.1 |u|^2`` 21, 300, 300, 169, 71, 18
+on seeds 1000-1005. A trace of seed 1002 shows why the noise matters: the plans answer a 0.02 perturbation with
+actions near the bounds (gear 500) and the hinges reach 5 rad/s within three steps, and every added
+curvature toward upright made that sooner, not later; this is not understood. So the teacher is not solved
+under exploration noise: it keeps the pole up for a whole window from about half the starts, and the
+suite's row shows what a policy fit to its labels does."""
 
 register_suite(
     Suite(

@@ -98,8 +98,8 @@ def default_cost(
     :class:`StockRewardCost` for Ant, HumanoidStandup, InvertedPendulum, InvertedDoublePendulum, Pusher and
     Reacher.
 
-    The stock costs are :class:`StockRewardCost`'s defaults except InvertedPendulum's, whose reward (an alive
-    bonus) is flat wherever the pole is healthy, so that a short-horizon planner sees nothing of where the
+    The stock costs are :class:`StockRewardCost`'s defaults except the pendulums'. InvertedPendulum's reward (an
+    alive bonus) is flat wherever the pole is healthy, so that a short-horizon planner sees nothing of where the
     episode is heading (measured with MPCGuidedGPS' replanning teacher, reset seeds 1000-1004, exploration
     0.05: under the plain stock cost the pole fell within 80 steps with 20-step windows, within 25 with
     80-step ones, although no window's backward pass failed). It gets three additions, none changing the
@@ -116,6 +116,12 @@ def default_cost(
 
     With these and a teacher window of 20 steps (the ``vs-ppo-model`` suite's setting; 80 steps still
     fail) the teacher keeps the pole up for all 1000 steps from seeds 1000-1004.
+
+    InvertedDoublePendulum's cost gets the same rail barrier, as ``x^2`` (:data:`DOUBLE_PENDULUM_RAIL_WEIGHT`,
+    the weight of its only barrier): its distance penalty pulls the tip up but nothing keeps the cart off the
+    rail's ends. With it, 20-step windows and no noise the teacher kept the pole up for 300 of 300 steps from
+    seeds 1000-1001 (without it: 195 and 38); under exploration noise it is not yet robust (the measurements
+    are in :data:`sb3_gps.bench.registry.MODEL_ALGOS`). A weight of 10 or 100 was worse.
 
     :param env: an env id or a made env (then its registered id, if any, gives the locomotion cost, as
         ``LocomotionCost.for_env(env_id)``).
@@ -148,24 +154,32 @@ def default_cost(
 
 PENDULUM_CONTROL_REGULARIZATION = 0.1
 """``control_regularization`` of InvertedPendulum's default cost (see :func:`default_cost`)."""
+DOUBLE_PENDULUM_RAIL_WEIGHT = 1.0
+"""``barrier_weight`` of InvertedDoublePendulum's default cost, whose only barrier is the cart's rail (see
+:func:`default_cost`)."""
 
 
 def _default_stock_settings(env: gymnasium.Env[Any, Any]) -> dict[str, Any]:
     """The :class:`StockRewardCost` keyword arguments of :func:`default_cost` for ``env`` (none but for
-    InvertedPendulum; see :func:`default_cost`)."""
-    if stock_env_family(env) != "InvertedPendulum":
+    the two pendulums; see :func:`default_cost`)."""
+    family = stock_env_family(env)
+    if family not in ("InvertedPendulum", "InvertedDoublePendulum"):
         return {}
     import mujoco
 
     model: Any = env.unwrapped.model  # type: ignore[attr-defined]
     slider = int(mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_JOINT, "slider"))
     if slider < 0 or not model.jnt_limited[slider]:
-        raise ValueError("InvertedPendulum's default cost needs the model's limited joint 'slider'")
+        raise ValueError(f"{family}'s default cost needs the model's limited joint 'slider'")
     lo, hi = (float(v) for v in model.jnt_range[slider])
+    rail = ((int(model.jnt_qposadr[slider]), lo, hi, 0.5 * (hi - lo)),)
+    if family == "InvertedDoublePendulum":
+        # Its only barrier is the rail's, so the weight sets the rail's alone: x^2 per step.
+        return {"barrier_weight": DOUBLE_PENDULUM_RAIL_WEIGHT, "extra_barriers": rail}
     return {
         "barrier_margin": 0.2,
         "control_regularization": PENDULUM_CONTROL_REGULARIZATION,
-        "extra_barriers": ((int(model.jnt_qposadr[slider]), lo, hi, 0.5 * (hi - lo)),),
+        "extra_barriers": rail,
     }
 
 
@@ -212,9 +226,10 @@ class StockRewardCost(BaseCost):
     gets no barrier.
 
     The table is this class' default. The GPS classes' default cost (:func:`default_cost`) differs from it
-    on InvertedPendulum alone: barrier margin 0.2 (the barrier is ``250 angle^2`` from upright), a barrier
-    ``10 x^2`` on the cart's rail ``|x| < 1`` and ``control_regularization=0.1``, because its alive bonus
-    gives a planner no gradient inside the healthy range (see :func:`default_cost` for the measurements).
+    on the pendulums alone. InvertedPendulum's gets barrier margin 0.2 (the barrier is ``250 angle^2`` from
+    upright), a barrier ``10 x^2`` on the cart's rail ``|x| < 1`` and ``control_regularization=0.1``, because
+    its alive bonus gives a planner no gradient inside the healthy range; InvertedDoublePendulum's gets the
+    rail barrier as ``x^2`` (see :func:`default_cost` for the measurements).
 
     :param env: an env id such as ``"Reacher-v5"`` (made with default arguments) or a made env instance.
     :param barrier_weight: cost of touching a health bound, per step; ``None`` means ``10 h`` with ``h``
