@@ -5,19 +5,18 @@ every point once; MPCGuidedGPS continues bit for bit. Tiny budgets (seconds)."""
 from __future__ import annotations
 
 import dataclasses
-import importlib.util
 import json
 import sys
 import zipfile
 from dataclasses import replace
 from pathlib import Path
-from types import ModuleType
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
 import pytest
 import torch as th
+from _scripts import load_script
 from stable_baselines3.common.callbacks import BaseCallback
 
 from sb3_gps.bench import checkpoint as ckpt
@@ -133,13 +132,6 @@ def test_vs_ppo_long_has_the_long_runs_settings(tmp_path: Path) -> None:
     assert all(ALGORITHMS[a].resumable for a in suite.algos)
     path = ROOT / "benchmarks" / "results" / "gps" / "walker2d_long_seed0" / "checkpoint.zip"
     if path.is_file():
-        spec = importlib.util.spec_from_file_location(
-            "train_mpc_gps_settings", ROOT / "benchmarks" / "train_mpc_gps.py"
-        )
-        assert spec is not None and spec.loader is not None
-        script: ModuleType = importlib.util.module_from_spec(spec)
-        sys.modules[spec.name] = script
-        spec.loader.exec_module(script)
         with zipfile.ZipFile(path) as archive:  # read only
             long_run = json.loads(archive.read("state.json"))["settings"]
         g, m = suite.gps, suite.gps.mpc
@@ -194,11 +186,7 @@ def test_the_mpcgps_builder_passes_the_typed_settings(tmp_path: Path) -> None:
 
 def test_the_long_run_script_builds_its_teacher_through_the_benchmarks_settings() -> None:
     """train_mpc_gps.py's settings map onto MPCSettings field by field, so both build the same teacher."""
-    spec = importlib.util.spec_from_file_location("train_mpc_gps_teacher", ROOT / "benchmarks" / "train_mpc_gps.py")
-    assert spec is not None and spec.loader is not None
-    script: ModuleType = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = script
-    spec.loader.exec_module(script)
+    script = load_script("train_mpc_gps", "train_mpc_gps_teacher")
     settings = script.TrainingSettings(
         teacher_horizon=12,
         iterations_per_replan=3,

@@ -3,15 +3,13 @@
 
 from __future__ import annotations
 
-import importlib.util
 import json
-import sys
 from pathlib import Path
-from types import ModuleType
 
 import gymnasium as gym
 import numpy as np
 import pytest
+from _scripts import load_script
 from scipy.spatial.distance import cdist
 
 from sb3_gps import MPCGuidedGPS
@@ -22,16 +20,7 @@ ROOT = Path(__file__).resolve().parents[1]
 PENDULUM = "InvertedPendulum-v5"
 
 
-def load_script() -> ModuleType:
-    spec = importlib.util.spec_from_file_location("diagnose_mpc_gps", ROOT / "benchmarks" / "diagnose_mpc_gps.py")
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module
-    spec.loader.exec_module(module)
-    return module
-
-
-script = load_script()
+script = load_script("diagnose_mpc_gps")
 
 
 def small_model() -> MPCGuidedGPS:

@@ -11,22 +11,15 @@ from pathlib import Path
 from types import ModuleType
 
 import pytest
+from _scripts import load_script
 
 ROOT = Path(__file__).resolve().parents[1]
 DOCS = ROOT / "docs"
 INVENTORY = DOCS / "_build" / "html" / "objects.inv"
 
 
-def _load(name: str, path: Path) -> ModuleType:
-    spec = importlib.util.spec_from_file_location(name, path)
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    spec.loader.exec_module(module)
-    return module
-
-
 def _apigen() -> ModuleType:
-    return _load("docs_apigen", DOCS / "apigen.py")
+    return load_script(DOCS / "apigen.py", "docs_apigen")
 
 
 def test_the_reference_covers_every_public_class_and_function_defined_in_a_public_module() -> None:
@@ -66,7 +59,7 @@ def _pages() -> list[Path]:
 
 def test_every_python_block_of_the_docs_and_the_readme_is_collected() -> None:
     """Sybil runs ```python fences only: a block fenced as ```py or ```python3 would silently not run."""
-    root_conftest = _load("root_conftest", ROOT / "conftest.py")
+    root_conftest = load_script(ROOT / "conftest.py", "root_conftest")
 
     for page in _pages():
         assert root_conftest.is_documentation(page), page

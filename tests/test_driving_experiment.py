@@ -9,7 +9,6 @@ script's ``--report-only``.
 from __future__ import annotations
 
 import csv
-import importlib.util
 import json
 import logging
 import os
@@ -21,6 +20,7 @@ from types import ModuleType
 from typing import Any
 
 import pytest
+from _scripts import load_script
 
 from sb3_gps.bench import cli, ioc_driving
 from sb3_gps.bench.ioc_driving import cross_validation
@@ -34,13 +34,8 @@ QUICK = "--n-train 2 --n-holdout 1 --horizon 20 --models linear gp --quick --gp-
 
 
 def _load(name: str) -> ModuleType:
-    """A script of ``benchmarks/``, loaded from its file (they are not a package)."""
-    spec = importlib.util.spec_from_file_location(f"{name}_driving_test", BENCHMARKS / f"{name}.py")
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = module  # dataclasses look their module up there
-    spec.loader.exec_module(module)
-    return module
+    """A script of ``benchmarks/``, a fresh copy under its own name."""
+    return load_script(name, f"{name}_driving_test")
 
 
 def _via_cli(argv: list[str]) -> object:

@@ -4,13 +4,12 @@ from __future__ import annotations
 
 import csv
 import hashlib
-import importlib.util
 import math
-import sys
 from pathlib import Path
 from types import ModuleType
 from typing import Any
 
+import _scripts
 import numpy as np
 import pytest
 
@@ -24,12 +23,7 @@ def load_script(fitted: dict[tuple[Any, ...], Any] | None = None) -> ModuleType:
 
     :param fitted: if given, a cache of learned costs that the script's fits go through (see :func:`fitted`).
     """
-    spec = importlib.util.spec_from_file_location("ioc_experiments", SCRIPT)
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    # Registered before executing: dataclasses resolve their module through sys.modules.
-    sys.modules[spec.name] = module
-    spec.loader.exec_module(module)
+    module = _scripts.load_script(SCRIPT)
     if fitted is not None:
         real = module.make_learner
 

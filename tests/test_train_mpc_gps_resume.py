@@ -11,7 +11,6 @@ from __future__ import annotations
 
 import csv
 import dataclasses
-import importlib.util
 import io
 import json
 import os
@@ -23,13 +22,13 @@ import time
 import zipfile
 from dataclasses import dataclass
 from pathlib import Path
-from types import ModuleType
 from typing import Any
 
 import gymnasium as gym
 import numpy as np
 import pytest
 import torch as th
+from _scripts import load_script
 from stable_baselines3.common.callbacks import BaseCallback
 
 from sb3_gps import MPCGuidedGPS
@@ -46,18 +45,7 @@ TIMING_COLUMNS = {"wall_s", "phase_s", "rss_mb", "gps/labels_per_s"}
 """CSV columns that measure the machine, not the run."""
 
 
-def load_script() -> ModuleType:
-    """Import the script as a module (benchmarks/ is not a package)."""
-    spec = importlib.util.spec_from_file_location("train_mpc_gps", SCRIPT)
-    assert spec is not None and spec.loader is not None
-    module = importlib.util.module_from_spec(spec)
-    # Registered before executing: dataclasses resolve their module through sys.modules.
-    sys.modules[spec.name] = module
-    spec.loader.exec_module(module)
-    return module
-
-
-script = load_script()
+script = load_script(SCRIPT)
 
 TINY = script.TrainingSettings(
     env=ENV,
