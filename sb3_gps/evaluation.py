@@ -38,7 +38,8 @@ class EnvReplay:
 
     :param states: states ``[T + 1, nx]`` read back from the env's ``data``.
     :param rewards: stock rewards ``[T]``.
-    :param healthy: the env's own ``is_healthy`` after each step ``[T]`` (all True for envs without one).
+    :param healthy: the env's own ``is_healthy`` after each step ``[T]`` (without one: not
+        terminating).
     :param x_velocity: the env's reported forward velocity per step ``[T]``.
     """
 
@@ -118,6 +119,12 @@ def set_env_state(env: gym.Env[Any, Any], x: Array) -> None:
         u.data.act[:] = x[nq + nv :]
 
 
+def _healthy(env: Any, terminated: bool) -> bool:
+    """The env's ``is_healthy`` after a step; an env without one (the pendulums: their termination is their
+    health check) is healthy while it does not terminate."""
+    return bool(getattr(env, "is_healthy", not terminated))
+
+
 def replay_in_env(env: gym.Env[Any, Any], x0: Array, U: Array, seed: int | None = 0) -> EnvReplay:
     """Reset ``env``, set its state to ``x0`` and step it through ``U``, ignoring termination.
 
@@ -133,9 +140,9 @@ def replay_in_env(env: gym.Env[Any, Any], x0: Array, U: Array, seed: int | None 
     states = [np.concatenate([d.qpos, d.qvel, d.act])]
     rewards, healthy, vel = [], [], []
     for a in U:
-        _, r, _, _, info = u.step(a)
+        _, r, term, _, info = u.step(a)
         rewards.append(r)
-        healthy.append(bool(getattr(u, "is_healthy", True)))
+        healthy.append(_healthy(u, term))
         vel.append(float(info.get("x_velocity", np.nan)))
         states.append(np.concatenate([d.qpos, d.qvel, d.act]))
     return EnvReplay(np.array(states), np.array(rewards), np.array(healthy, dtype=bool), np.array(vel))
@@ -187,7 +194,7 @@ def evaluate_policy_episodes(
 ) -> list[PolicyEpisode]:
     """Run ``predict(obs) -> action`` deterministically from each reset seed in a fresh ``env_id`` env.
 
-    Health is the env's own ``is_healthy`` (all steps count as healthy for envs without one); the episode
+    Health is the env's own ``is_healthy`` (for envs without one, such as the pendulums, not terminating); the episode
     ends on the env's termination or after ``max_steps`` steps (gymnasium's stock limit is 1000).
 
     :param predict: maps an observation to an action (e.g. ``lambda o: model.predict(o, deterministic=True)[0]``).
@@ -210,7 +217,7 @@ def evaluate_policy_episodes(
                 n += 1
                 if t < horizon:
                     vel.append(float(info.get("x_velocity", np.nan)))
-                if healthy_steps is None and not bool(getattr(u, "is_healthy", True)):
+                if healthy_steps is None and not _healthy(u, terminated):
                     healthy_steps = t
                 if terminated or truncated:
                     break
@@ -241,7 +248,8 @@ class EnvRollout:
     :param actions: the commanded actions ``[n, nu]``, clipped to the action space (the env's motor noise is
         added after them, inside ``env.step``).
     :param rewards: stock rewards ``[n]``.
-    :param healthy: the env's own ``is_healthy`` after each step ``[n]`` (all True for envs without one).
+    :param healthy: the env's own ``is_healthy`` after each step ``[n]`` (without one: not
+        terminating).
     :param terminated: the env's termination flag of each step ``[n]``.
     :param x_velocity: the env's reported forward velocity per step ``[n]`` (NaN where it reports none).
     :param torques: commanded torques ``[n, nu]``: the actions times the actuators' gear (``actuator_gear[:, 0]``).
@@ -318,7 +326,7 @@ def rollout_in_env(
         obs, r, term, _, info = u.step(a)
         actions.append(a)
         rewards.append(float(r))
-        healthy.append(bool(getattr(u, "is_healthy", True)))
+        healthy.append(_healthy(u, term))
         terminated.append(bool(term))
         velocity.append(float(info.get("x_velocity", np.nan)))
         states.append(np.concatenate([d.qpos, d.qvel, d.act]).astype(np.float64))

@@ -208,6 +208,20 @@ def test_evaluation_matches_a_replay_of_the_same_actions():
     assert ep.velocity == pytest.approx(float(np.mean(rep.x_velocity[: ep.length])))
 
 
+def test_a_pendulum_that_terminates_falls():
+    """The pendulums have no ``is_healthy``: their termination is their health check, so a dropped pole is a
+    fall (it used to count as healthy, and the fall rate read 0 for episodes of 10-40 steps)."""
+    summary = evaluate_predictor(lambda o: np.array([1.0]), "InvertedDoublePendulum-v5", FAST_EVAL)
+    assert summary.fall_rate == 1.0
+    assert all(e.fell and e.length < 50 for e in summary.episodes), [e.length for e in summary.episodes]
+    steady = evaluate_predictor(lambda o: np.zeros(2), "Reacher-v5", replace(FAST_EVAL, max_steps=50, cost_horizon=50))
+    assert steady.fall_rate == 0.0 and all(e.length == 50 for e in steady.episodes)
+    env = gym.make("InvertedDoublePendulum-v5")
+    rep = replay_in_env(env, np.concatenate([env.unwrapped.init_qpos, env.unwrapped.init_qvel]), np.ones((60, 1)))
+    env.close()
+    assert not rep.all_healthy and rep.steps_healthy < 50
+
+
 def test_swimmer_never_falls_and_gps_cost_reward_is_minus_the_running_cost():
     summary = evaluate_predictor(lambda o: np.array([0.5, -0.5]), "Swimmer-v5", FAST_EVAL)
     assert summary.fall_rate == 0.0 and all(e.length == 200 for e in summary.episodes)
