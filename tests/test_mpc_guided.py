@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 
 from sb3_gps import MPCGuidedGPS
-from sb3_gps.algos.label_buffer import LabelBuffer
+from sb3_gps.algos.label_buffer import LabelBuffer, cap_precision
 from sb3_gps.algos.mpc_guided import MixingSchedule
 from sb3_gps.callbacks import StopTrainingOnIterations
 from sb3_gps.costs.quadratic import QuadraticCost
@@ -112,9 +112,10 @@ def test_fit_covariance_and_dual_step_follow_their_closed_forms(monkeypatch: pyt
     model = small_model(lambda_init=0.6, dual_step_size=1.0, kl_target=0.5, lambda_max=1.0)
     model.learn(1)  # initialization only: one pure-teacher episode, the first fit
     assert model.labels is not None
-    P = model.labels.precision
+    P = model.labels.precision[:, 0, 0]  # one action: the precision is its own eigenvalue
+    P = np.minimum(P, 100.0 * np.median(P))  # label_precision_cap's default
     # sigma_j^2 = N / sum_n (P_n)_jj minimizes sum_n tr(Sigma P_n) - log|Sigma| over diagonal Sigma.
-    np.testing.assert_allclose(model.policy.action_std() ** 2, 1.0 / np.mean(P[:, np.arange(1), np.arange(1)], axis=0))
+    np.testing.assert_allclose(model.policy.action_std() ** 2, 1.0 / np.mean(P))
     lam_before = model.lam
     kl = iter([3.0, 0.05, 500.0])
     monkeypatch.setattr(model, "_policy_kl", lambda episodes: next(kl))
@@ -128,6 +129,78 @@ def test_fit_covariance_and_dual_step_follow_their_closed_forms(monkeypatch: pyt
         seen.append(model.lam)
     np.testing.assert_allclose(seen, expected)
     assert expected == [1.0, 0.5, 1.0]  # capped, halved, capped
+
+
+def test_cap_precision_clips_only_the_outlying_eigenvalues() -> None:
+    rng = np.random.default_rng(0)
+    V = np.linalg.qr(rng.normal(size=(3, 3)))[0]
+    ordinary = V @ np.diag([1.0, 2.0, 3.0]) @ V.T
+    outlier = V @ np.diag([1.0, 2.0, 1e9]) @ V.T
+    broken = np.full((3, 3), np.nan)
+    capped = cap_precision(np.stack([ordinary, outlier, broken]), ceiling=50.0)
+    np.testing.assert_array_equal(capped[0], ordinary)
+    # Each eigenvector of the outlier keeps its eigenvalue, the largest one clipped at the ceiling.
+    np.testing.assert_allclose(capped[1] @ V, V * np.array([1.0, 2.0, 50.0]), atol=1e-9)
+    assert np.all(np.isnan(capped[2]))
+    buf = LabelBuffer(obs_dim=1, action_dim=3, capacity=10)
+    buf.add(np.zeros((2, 1)), np.zeros((2, 3)), np.stack([ordinary, outlier]), iteration=0)
+    # The median of the six eigenvalues 1, 1, 2, 2, 3, 1e9 is 2.
+    assert buf.precision_ceiling(10.0) == pytest.approx(20.0)
+    assert buf.precision_ceiling(None) == np.inf
+    with pytest.raises(ValueError, match="ceiling"):
+        cap_precision(np.stack([ordinary]), ceiling=0.0)
+
+
+def test_one_near_deterministic_label_neither_collapses_the_policy_std_nor_owns_the_fit() -> None:
+    """The Walker2d-v5 long run's failure: one label with a precision 10^8 times the others' took nearly all the
+    fit's weight and set the closed-form std to 1e-4."""
+    model = small_model(policy_fit_iterations=200)
+    model.learn(1)
+    assert model.labels is not None
+    n = 400
+    obs = np.random.default_rng(1).normal(size=(n, model.labels.obs_dim))
+    targets = np.full((n, 1), 0.5)
+    targets[0] = -2.0  # the outlier's label disagrees with the other 399
+    precision = np.ones((n, 1, 1))
+    precision[0] = 1e10
+    theta0 = model.policy.get_numpy()
+    stds, errors = {}, {}
+    for cap in (100.0, None):
+        model.policy.set_from_numpy(theta0)
+        model.label_precision_cap = cap
+        model.labels = LabelBuffer(model.labels.obs_dim, 1, n)
+        model.labels.add(obs, targets, precision, iteration=0)
+        model._fit_policy()
+        stds[cap] = float(model.policy.action_std()[0])
+        errors[cap] = float(np.median(np.abs(model.policy.mean_numpy(obs[1:]) - 0.5)))
+    # Capped at 100 x the median precision: sigma^2 = 400 / (399 + 100). Raw: 400 / (399 + 1e10).
+    assert stds[100.0] == pytest.approx(np.sqrt(400.0 / 499.0))
+    assert stds[None] == pytest.approx(np.sqrt(400.0 / (399.0 + 1e10)))
+    # Capped, the outlier weighs as much as 100 ordinary labels: the fit stays near the 399 agreeing ones (a
+    # constant would miss them by 0.5). Raw, it weighs 10^10 and the fit is thrown far off (here by 14).
+    assert errors[100.0] < 0.5
+    assert errors[None] > 10.0 * errors[100.0]
+    with pytest.raises(ValueError, match="label_precision_cap"):
+        small_model(label_precision_cap=0.5)
+
+
+def test_the_policy_fit_does_not_depend_on_the_scale_of_its_weights() -> None:
+    """Scaling every weight by 1e-6 does not move the minimizer; L-BFGS-B's absolute stopping test for a loss
+    below 1 stopped such a fit after one iteration before the loss was normalized."""
+    model = small_model(policy_fit_iterations=60)
+    model.learn(1)
+    assert model.labels is not None
+    rng = np.random.default_rng(2)
+    obs = rng.normal(size=(50, model.labels.obs_dim))
+    targets = np.tanh(obs[:, :1] - obs[:, 1:2])
+    theta0 = model.policy.get_numpy(include_log_std=False)
+    fitted = {}
+    for scale in (1.0, 1e-6):
+        model.policy.set_from_numpy(theta0, include_log_std=False)
+        f0, f1, accepted = model._fit_policy_mean(obs, targets, np.full((50, 1, 1), scale))
+        assert accepted and f1 < 0.2 * f0
+        fitted[scale] = model.policy.get_numpy(include_log_std=False)
+    np.testing.assert_allclose(fitted[1e-6], fitted[1.0], rtol=1e-6, atol=1e-8)
 
 
 def test_non_finite_teacher_labels_never_reach_the_fit(monkeypatch: pytest.MonkeyPatch) -> None:

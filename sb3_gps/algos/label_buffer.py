@@ -74,6 +74,16 @@ class LabelBuffer:
         self.iteration = np.concatenate([self.iteration, np.full(int(ok.sum()), int(iteration))])[-self.capacity :]
         return int(n - ok.sum())
 
+    def precision_ceiling(self, ratio: float | None) -> float:
+        """The largest precision eigenvalue a label keeps: ``ratio`` times the median eigenvalue over the buffer.
+
+        :param ratio: the multiple of the median; ``None`` or ``inf``: no ceiling.
+        :return: the ceiling (``inf`` without one or for an empty buffer).
+        """
+        if ratio is None or not np.isfinite(ratio) or len(self) == 0:
+            return float("inf")
+        return float(ratio * np.median(np.linalg.eigvalsh(self.precision)))
+
     def to_arrays(self) -> dict[str, Array]:
         """The rows as named arrays (for the model's saved state; the iterations as floats, as the store keeps
         every array)."""
@@ -98,3 +108,32 @@ class LabelBuffer:
         self.mean = np.asarray(mean, dtype=np.float64)
         self.precision = np.asarray(precision, dtype=np.float64)
         self.iteration = np.asarray(arrays["iteration"], dtype=np.int64)
+
+
+def cap_precision(precision: Array, ceiling: float) -> Array:
+    """Symmetric precisions with their eigenvalues clipped at ``ceiling`` (eigenvectors kept).
+
+    A replanning teacher's local Gaussian is now and then almost deterministic in one direction (on the
+    Walker2d-v5 long run 18 of 3049 labels had a precision trace 100 to 10^8 times the median). Weighted by its raw
+    precision, one such label outweighs all the others together, in the fit and in the closed-form policy
+    covariance; clipping keeps the thesis' weighting for every ordinary label and bounds the outliers.
+
+    :param precision: ``[N, nu, nu]`` symmetric; rows that are not finite are returned as they are (the
+        callers drop them).
+    :param ceiling: the largest eigenvalue kept (``inf``: returned unchanged).
+    :return: the capped precisions, same shape.
+    :raises ValueError: if ``ceiling`` is not positive.
+    """
+    if not ceiling > 0.0:
+        raise ValueError(f"the precision ceiling must be > 0, got {ceiling}")
+    if not np.isfinite(ceiling):
+        return precision
+    finite = np.all(np.isfinite(precision), axis=(1, 2))
+    w, V = np.linalg.eigh(precision[finite])
+    over = np.any(w > ceiling, axis=1)
+    if not np.any(over):
+        return precision
+    capped = precision.copy()
+    rows = np.flatnonzero(finite)[over]
+    capped[rows] = np.einsum("nij,nj,nkj->nik", V[over], np.minimum(w[over], ceiling), V[over])
+    return capped

@@ -57,7 +57,7 @@ import numpy as np
 from stable_baselines3.common.type_aliases import GymEnv
 
 from sb3_gps.algos.base import GuidedPolicySearch, IterationTimes
-from sb3_gps.algos.label_buffer import LabelBuffer
+from sb3_gps.algos.label_buffer import LabelBuffer, cap_precision
 from sb3_gps.algos.label_executor import (
     Episode,
     LabelContext,
@@ -151,6 +151,12 @@ class MPCGuidedGPS(GuidedPolicySearch):
         two feed each other (on the Walker2d-v5 long run sigma fell from 0.02 to 1e-4, and the term grew about
         10^3 times more curved than the cost, so that the teacher copied the policy). The policy itself keeps
         its fitted std. 0: no floor.
+    :param label_precision_cap: the largest precision eigenvalue a label keeps in the fit, the policy's
+        closed-form covariance and the KL of the dual step, as a multiple of the median eigenvalue over all
+        labels (default 100; ``None``: no cap). A teacher's Gaussian is now and then almost deterministic in
+        one direction (on the Walker2d-v5 long run traces up to 10^8 times the median), and one such label
+        would otherwise carry nearly all the weight: the fit matched a handful of labels and the policy std
+        collapsed to 1e-4 (see :func:`~sb3_gps.algos.label_buffer.cap_precision`).
     :param lambda_init: initial weight of ``-log pi`` in the teacher's cost (default 1e-3: the first mixed
         iteration's teacher is nearly the plain one).
     :param dual_step_size: ``eta``: the largest change of ``log2 lambda`` per iteration (default 1: at most a
@@ -191,6 +197,7 @@ class MPCGuidedGPS(GuidedPolicySearch):
         mixing: MixingSchedule | None = None,
         exploration_std: float = 0.05,
         guiding_std_floor: float = 0.05,
+        label_precision_cap: float | None = 100.0,
         lambda_init: float = 1e-3,
         dual_step_size: float = 1.0,
         kl_target: float = 2.0,
@@ -208,6 +215,8 @@ class MPCGuidedGPS(GuidedPolicySearch):
             raise ValueError(f"exploration_std must be finite and >= 0, got {exploration_std}")
         if guiding_std_floor < 0.0 or not np.isfinite(guiding_std_floor):
             raise ValueError(f"guiding_std_floor must be finite and >= 0, got {guiding_std_floor}")
+        if label_precision_cap is not None and not (np.isfinite(label_precision_cap) and label_precision_cap >= 1.0):
+            raise ValueError(f"label_precision_cap must be None or a finite multiple >= 1, got {label_precision_cap}")
         if not (0.0 < lambda_min <= lambda_init <= lambda_max) or dual_step_size < 0.0 or not kl_target > 0.0:
             raise ValueError(
                 "need 0 < lambda_min <= lambda_init <= lambda_max, dual_step_size >= 0 and kl_target > 0; got "
@@ -232,6 +241,7 @@ class MPCGuidedGPS(GuidedPolicySearch):
         self.mixing = MixingSchedule() if mixing is None else mixing
         self.exploration_std = float(exploration_std)
         self.guiding_std_floor = float(guiding_std_floor)
+        self.label_precision_cap = None if label_precision_cap is None else float(label_precision_cap)
         self.lam = float(lambda_init)
         self.dual_step_size = float(dual_step_size)
         self.kl_target = float(kl_target)
@@ -410,12 +420,17 @@ class MPCGuidedGPS(GuidedPolicySearch):
     def _fit_policy(self) -> tuple[float, float, bool]:
         """Precision-weighted least squares of the policy mean on every label, then the closed-form covariance."""
         assert self.labels is not None
-        P = self.labels.precision
-        # Scaling the weights does not move the minimizer; normalizing keeps L-BFGS' tolerances meaningful.
-        W = P / np.mean(np.trace(P, axis1=1, axis2=2))
+        P = cap_precision(self.labels.precision, self._precision_ceiling())
+        # Scaling the weights does not move the minimizer; the median keeps a typical label's weight near 1.
+        W = P / np.median(np.trace(P, axis1=1, axis2=2))
         fit = self._fit_policy_mean(self.labels.obs, self.labels.mean, W)
         self.policy.set_action_std(np.sqrt(1.0 / np.mean(np.diagonal(P, axis1=1, axis2=2), axis=0)))
         return fit
+
+    def _precision_ceiling(self) -> float:
+        """The largest label precision eigenvalue the fit and the dual step use (``inf`` without a cap)."""
+        assert self.labels is not None
+        return self.labels.precision_ceiling(self.label_precision_cap)
 
     def _policy_kl(self, episodes: list[Episode]) -> float:
         """Mean KL(pi(u | x) || teacher(u | x)) over the episodes' labelled states whose KL is finite, or NaN
@@ -425,7 +440,7 @@ class MPCGuidedGPS(GuidedPolicySearch):
         if obs.shape[0] == 0:
             return 0.0
         mean = np.concatenate([ep.mean for ep in episodes])
-        precision = np.concatenate([ep.precision for ep in episodes])
+        precision = cap_precision(np.concatenate([ep.precision for ep in episodes]), self._precision_ceiling())
         mu_pi = self.policy.mean_numpy(obs)
         kl = gaussian_kl_to_precision(mu_pi, self.policy.action_covariance(), mean, precision)
         finite = np.isfinite(kl)
