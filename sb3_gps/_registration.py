@@ -13,12 +13,15 @@ ENV_ENTRY_POINTS: dict[str, str] = {
     "sb3_gps/ThesisSwimmer-v0": "sb3_gps.envs.thesis_models:ThesisSwimmerEnv",
     "sb3_gps/ThesisHopper-v0": "sb3_gps.envs.thesis_models:ThesisHopperEnv",
     "sb3_gps/ThesisWalker2d-v0": "sb3_gps.envs.thesis_models:ThesisWalker2dEnv",
+    # The same model; its default cost switches from walking to prancing (sb3_gps.costs.phased).
+    "sb3_gps/ThesisWalker2dPrancing-v0": "sb3_gps.envs.thesis_models:ThesisWalker2dEnv",
 }
 
 ENV_MAX_EPISODE_STEPS: dict[str, int] = {
     "sb3_gps/ThesisSwimmer-v0": 500,
     "sb3_gps/ThesisHopper-v0": 500,
     "sb3_gps/ThesisWalker2d-v0": 500,
+    "sb3_gps/ThesisWalker2dPrancing-v0": 500,
 }
 """Episode limits (``TimeLimit``) of the ids that have one: the thesis models' T = 500."""
 

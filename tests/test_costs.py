@@ -16,12 +16,15 @@ from sb3_gps.costs import (
     Cost,
     CostDerivatives,
     LocomotionCost,
+    PhasedCost,
     QuadraticCost,
     ScaledCost,
     SumCost,
+    default_cost,
     gym_health_ranges,
     qpos_tangent_indices,
 )
+from sb3_gps.costs.phased import PRANCING_WALKER_ID, prancing_walker_cost
 
 Array = np.ndarray
 Plus = Callable[[Array, Array], Array]
@@ -646,3 +649,87 @@ def test_overspeed_penalty_matches_finite_differences_and_formula(env_id: str) -
     np.testing.assert_allclose(cost.value(X, U) - plain.value(X, U), over, rtol=1e-12, atol=1e-12)
     with pytest.raises(ValueError, match="needs max_velocity"):
         LocomotionCost(nq=3, nv=3, nu=1, velocity_index=0, target_velocity=1.0, overspeed_weight=1.0)
+
+
+# ----------------------------------------------------------------------------- PhasedCost
+def test_phased_cost_takes_each_step_from_its_phase_and_matches_finite_differences() -> None:
+    rng = np.random.default_rng(7)
+    ndx, nu, T = 3, 2, 6
+    first, second = random_quadratic(rng, ndx, nu, None), random_quadratic(rng, ndx, nu, None)
+    X, U = rng.normal(size=(T + 1, ndx)), rng.normal(size=(T, nu))
+    a, b = first.evaluate(X, U), second.evaluate(X, U)
+    for switch in (0, 1, 4, T, T + 3):
+        cost = PhasedCost(first, second, switch)
+        d = cost.evaluate(X, U)
+        for t in range(T + 1):  # states, the final one included
+            src = b if t >= switch else a
+            np.testing.assert_array_equal(d.l[t], src.l[t])
+            np.testing.assert_array_equal(d.lx[t], src.lx[t])
+            np.testing.assert_array_equal(d.lxx[t], src.lxx[t])
+        for t in range(T):
+            src = b if t >= switch else a
+            np.testing.assert_array_equal(d.lu[t], src.lu[t])
+            np.testing.assert_array_equal(d.luu[t], src.luu[t])
+            np.testing.assert_array_equal(d.lux[t], src.lux[t])
+        batch_X, batch_U = np.stack([X, 2 * X]), np.stack([U, -U])
+        np.testing.assert_allclose(cost.value(batch_X, batch_U)[0], d.l)
+        np.testing.assert_allclose(cost.value(batch_X, batch_U)[1], cost.evaluate(2 * X, -U).l)
+        assert_derivatives_match(cost, X, U, ndx, euclidean_plus)
+
+
+def test_a_phased_cost_window_sees_the_switch_where_the_episode_does() -> None:
+    rng = np.random.default_rng(8)
+    ndx, nu, T, H = 2, 1, 12, 4
+    cost = PhasedCost(random_quadratic(rng, ndx, nu, None), random_quadratic(rng, ndx, nu, None), switch_step=7)
+    X, U = rng.normal(size=(T + 1, ndx)), rng.normal(size=(T, nu))
+    whole = cost.value(X, U)
+    for start in range(T - H + 1):
+        window = cost.for_window(start, H).value(X[start : start + H + 1], U[start : start + H])
+        # Every step of the window but its final state (a window's own terminal term) is the episode's.
+        np.testing.assert_allclose(window[:H], whole[start : start + H])
+    with pytest.raises(ValueError, match="switch_step"):
+        PhasedCost(cost.before, cost.after, -1)
+    with pytest.raises(TypeError, match="Cost protocol"):
+        PhasedCost(cost.before, "walk", 3)  # type: ignore[arg-type]
+    with pytest.raises(ValueError, match="window starts"):
+        cost.for_window(-1, H)
+
+
+def test_mpc_plans_each_window_with_the_phase_it_falls_in() -> None:
+    """A point mass told to sit at +1 for 15 steps and at -1 after: receding-horizon windows that see the
+    switch coming move it over in time, and the planner hands MPC the windows' costs."""
+    from sb3_gps.dynamics.analytic import LinearDynamics
+    from sb3_gps.trajopt.mpc import MPC
+    from sb3_gps.trajopt.planner import TrajectoryPlanner
+
+    dyn = LinearDynamics(A=np.array([[1.0, 0.1], [0.0, 1.0]]), B=np.array([[0.0], [0.1]]))
+
+    def hold(target: float) -> QuadraticCost:
+        return QuadraticCost(Q=np.diag([10.0, 0.1]), R=np.array([[0.01]]), x_ref=np.array([target, 0.0]))
+
+    cost = PhasedCost(hold(1.0), hold(-1.0), switch_step=15)
+    mpc = MPC(dyn, cost, horizon=10, iterations_per_step=2, cost_for_window=cost.for_window)
+    res = mpc.run(np.zeros(2), 30)
+    assert np.all(np.abs(res.X[7:10, 0] - 1.0) < 0.05)  # held at +1 before the switch comes in view
+    assert res.X[12, 0] < res.X[9, 0] - 0.2  # the windows see the switch coming and leave early
+    assert np.all(np.abs(res.X[22:, 0] + 1.0) < 0.05)  # then at -1
+    blind = MPC(dyn, cost, horizon=10, iterations_per_step=2).run(np.zeros(2), 30)
+    assert np.all(np.abs(blind.X[7:, 0] - 1.0) < 0.05)  # without windowed costs every window is at step 0
+    planner = TrajectoryPlanner(dyn, cost, mpc_horizon=10)
+    assert planner.mpc.cost_for_window is not None
+    assert TrajectoryPlanner(dyn, hold(1.0), mpc_horizon=10).mpc.cost_for_window is None
+
+
+def test_the_prancing_walker_switches_to_its_prance_after_2_5_seconds() -> None:
+    cost = default_cost(PRANCING_WALKER_ID)
+    assert isinstance(cost, PhasedCost)
+    assert cost.switch_step == 250  # 2.5 s at the thesis walker's 0.01 s
+    walk, prance = cost.before, cost.after
+    assert isinstance(walk, LocomotionCost) and isinstance(prance, LocomotionCost)
+    assert walk.target_velocity == LocomotionCost.for_env("sb3_gps/ThesisWalker2d-v0").target_velocity
+    assert (prance.target_velocity, prance.target_height, prance.height_weight) == (1.0, 1.35, 30.0)
+    assert [b.weight for b in prance.barriers] == [b.weight for b in walk.barriers]
+    with pytest.raises(ValueError, match="walker"):
+        prancing_walker_cost("Hopper-v5")
+    with pytest.raises(ValueError, match="switch_time"):
+        prancing_walker_cost(switch_time=0.0)

@@ -177,16 +177,16 @@ def test_one_near_deterministic_label_neither_collapses_the_policy_std_nor_owns_
     assert stds[100.0] == pytest.approx(np.sqrt(400.0 / 499.0))
     assert stds[None] == pytest.approx(np.sqrt(400.0 / (399.0 + 1e10)))
     # Capped, the outlier weighs as much as 100 ordinary labels: the fit stays near the 399 agreeing ones (a
-    # constant would miss them by 0.5). Raw, it weighs 10^10 and the fit is thrown far off (here by 14).
+    # constant would miss them by 0.5). Raw, it weighs 10^10 and drags them most of the way to its -2.
     assert errors[100.0] < 0.5
-    assert errors[None] > 10.0 * errors[100.0]
+    assert errors[None] > 1.0
     with pytest.raises(ValueError, match="label_precision_cap"):
         small_model(label_precision_cap=0.5)
 
 
 def test_the_policy_fit_does_not_depend_on_the_scale_of_its_weights() -> None:
-    """Scaling every weight by 1e-6 does not move the minimizer; L-BFGS-B's absolute stopping test for a loss
-    below 1 stopped such a fit after one iteration before the loss was normalized."""
+    """Scaling every weight of a loss below 1 by 1e-9 moves neither the minimizer nor the fit. Before the loss was
+    normalized, L-BFGS-B's absolute stopping tests for a small loss ended such a fit at its start."""
     model = small_model(policy_fit_iterations=60)
     model.learn(1)
     assert model.labels is not None
@@ -195,12 +195,13 @@ def test_the_policy_fit_does_not_depend_on_the_scale_of_its_weights() -> None:
     targets = np.tanh(obs[:, :1] - obs[:, 1:2])
     theta0 = model.policy.get_numpy(include_log_std=False)
     fitted = {}
-    for scale in (1.0, 1e-6):
+    for scale in (1e-3, 1e-12):
         model.policy.set_from_numpy(theta0, include_log_std=False)
         f0, f1, accepted = model._fit_policy_mean(obs, targets, np.full((50, 1, 1), scale))
+        assert f0 < 1.0  # the case this is about: a loss below 1
         assert accepted and f1 < 0.2 * f0
         fitted[scale] = model.policy.get_numpy(include_log_std=False)
-    np.testing.assert_allclose(fitted[1e-6], fitted[1.0], rtol=1e-6, atol=1e-8)
+    np.testing.assert_allclose(fitted[1e-12], fitted[1e-3], rtol=1e-6, atol=1e-8)
 
 
 def test_non_finite_teacher_labels_never_reach_the_fit(monkeypatch: pytest.MonkeyPatch) -> None:

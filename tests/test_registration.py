@@ -62,5 +62,6 @@ def test_import_sb3_gps_registers_every_env_in_a_fresh_interpreter() -> None:
     assert proc.returncode == 0, f"stdout:\n{proc.stdout}\nstderr:\n{proc.stderr}"
     assert proc.stdout.strip().splitlines()[-1] == (
         "ok ['sb3_gps/Driving-v0', 'sb3_gps/PlanarNavigation-v0', 'sb3_gps/RobotArm-v0', "
-        "'sb3_gps/ThesisHopper-v0', 'sb3_gps/ThesisSwimmer-v0', 'sb3_gps/ThesisWalker2d-v0']"
+        "'sb3_gps/ThesisHopper-v0', 'sb3_gps/ThesisSwimmer-v0', 'sb3_gps/ThesisWalker2d-v0', "
+        "'sb3_gps/ThesisWalker2dPrancing-v0']"
     )

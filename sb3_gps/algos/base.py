@@ -483,12 +483,12 @@ class GuidedPolicySearch(BaseAlgorithm):
     def _fit_policy_mean(self, obs: Array, targets: Array, weights: Array) -> tuple[float, float, bool]:
         """Weighted least squares on the policy mean: ``min 1/2 mean_n (a_n - mu(o_n))^T W_n (a_n - mu(o_n))``.
 
-        L-BFGS from the current parameters (``policy_fit_iterations`` iterations), on the loss divided by its
-        starting value. L-BFGS-B stops when a step gains less than ``ftol * max(|f|, 1)``, an absolute test
-        for a loss below 1. Without the division a loss that starts at 2e-5 (label weights dominated by a few
-        large ones) stopped the fit after one iteration, on every iteration of the Walker2d-v5 long runs. A
-        fit that ends with a non-finite loss or a worse one than it started with is rejected (parameters
-        restored, warning).
+        L-BFGS from the current parameters (``policy_fit_iterations`` iterations). A loss that starts below 1
+        is divided by its starting value: L-BFGS-B stops when a step gains less than ``ftol * max(|f|, 1)``,
+        an absolute test for a loss below 1, and a loss that started at 2e-5 (label weights dominated by a
+        few large ones) stopped the fit after one iteration on every iteration of the Walker2d-v5 long runs.
+        A loss of 1 or more keeps its scale, where the test is relative already. A fit that ends with a
+        non-finite loss or a worse one than it started with is rejected (parameters restored, warning).
 
         :param obs: observations ``[N, nobs]``.
         :param targets: target actions ``[N, nu]``.
@@ -507,7 +507,7 @@ class GuidedPolicySearch(BaseAlgorithm):
         theta0 = pol.get_numpy(include_log_std=False)
         f0, _ = pol.loss_and_flat_grad(theta0, loss_fn, include_log_std=False)
 
-        scale = 1.0 / f0 if np.isfinite(f0) and f0 > 0.0 else 1.0
+        scale = 1.0 / f0 if 0.0 < f0 < 1.0 else 1.0
 
         def fun(theta: Array) -> tuple[float, Array]:
             f, g = pol.loss_and_flat_grad(theta, loss_fn, include_log_std=False)

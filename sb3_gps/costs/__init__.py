@@ -1,5 +1,5 @@
-"""Trajectory costs: the :class:`Cost` protocol, sums/scaling, quadratic, locomotion, ground-penetration and
-stock-reward costs."""
+"""Trajectory costs: the :class:`Cost` protocol, sums/scaling, quadratic, locomotion, ground-penetration,
+stock-reward and phased (time-switched) costs."""
 
 from sb3_gps.costs.base import BaseCost, Cost, CostDerivatives, ScaledCost, SumCost, check_trajectory
 from sb3_gps.costs.ground import GroundPenetrationCost
@@ -11,6 +11,7 @@ from sb3_gps.costs.locomotion import (
     gym_health_ranges,
     qpos_tangent_indices,
 )
+from sb3_gps.costs.phased import PhasedCost, WindowedCost
 from sb3_gps.costs.quadratic import QuadraticCost, StateDiff
 from sb3_gps.costs.stock import (
     COST_CHOICES,
@@ -31,6 +32,7 @@ __all__ = [
     "HealthRanges",
     "LOCOMOTION_ENVS",
     "LocomotionCost",
+    "PhasedCost",
     "PostureTerm",
     "QuadraticCost",
     "STOCK_ENVS",
@@ -38,6 +40,7 @@ __all__ = [
     "StateDiff",
     "StockRewardCost",
     "SumCost",
+    "WindowedCost",
     "check_trajectory",
     "default_cost",
     "gym_health_ranges",

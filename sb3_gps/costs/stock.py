@@ -41,6 +41,7 @@ import numpy as np
 
 from sb3_gps.costs.base import Array, BaseCost, CostDerivatives, check_trajectory
 from sb3_gps.costs.locomotion import HealthRanges, LocomotionCost, gym_health_ranges, qpos_tangent_indices
+from sb3_gps.costs.phased import PRANCING_WALKER_ID, prancing_walker_cost
 
 if TYPE_CHECKING:
     import gymnasium
@@ -94,7 +95,8 @@ def default_cost(
 
     ``None`` means :meth:`LocomotionCost.for_env <sb3_gps.costs.locomotion.LocomotionCost.for_env>` for
     Swimmer, Hopper, Walker2d, HalfCheetah and Humanoid (:data:`LOCOMOTION_ENVS`) and for any env that is not
-    one of the 11 stock v5 envs (the thesis models, for instance; an unsupported model raises its error), and
+    one of the 11 stock v5 envs (the thesis models, for instance; an unsupported model raises its error), but
+    :func:`~sb3_gps.costs.phased.prancing_walker_cost` for ``sb3_gps/ThesisWalker2dPrancing-v0``, and
     :class:`StockRewardCost` for Ant, HumanoidStandup, InvertedPendulum, InvertedDoublePendulum, Pusher and
     Reacher.
 
@@ -146,6 +148,8 @@ def default_cost(
         if choice == "stock":
             return StockRewardCost(made, n_threads=n_threads, **_default_stock_settings(made))
         spec = made.unwrapped.spec
+        if spec is not None and spec.id == PRANCING_WALKER_ID:
+            return prancing_walker_cost(made)
         return LocomotionCost.for_env(made if spec is None else spec.id)
     finally:
         if isinstance(env, str):

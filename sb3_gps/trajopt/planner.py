@@ -19,6 +19,7 @@ from numpy.typing import ArrayLike
 
 from sb3_gps.costs.base import Cost
 from sb3_gps.costs.locomotion import LocomotionCost
+from sb3_gps.costs.phased import WindowedCost
 from sb3_gps.dynamics.base import Array, Dynamics
 from sb3_gps.trajopt.controller import LinearGaussianController
 from sb3_gps.trajopt.ilqg import ILQG, ILQGResult, ILQGSettings
@@ -68,7 +69,9 @@ class TrajectoryPlanner:
     the MPC windows' ``tol_rel_cost`` (``mpc_tolerance``) and the refinement's ``mu_init``.
 
     :param dynamics: the system.
-    :param cost: the trajectory cost (time-invariant, as MPC evaluates it on sliding windows).
+    :param cost: the trajectory cost. MPC evaluates it on sliding windows, so it is time-invariant, or a
+        :class:`~sb3_gps.costs.phased.WindowedCost` (such as :class:`~sb3_gps.costs.phased.PhasedCost`), whose
+        ``for_window`` gives each window its own cost.
     :param mpc_horizon: MPC planning window in steps. 80 steps is 0.64 s on Hopper/Walker2d, more than
         one hop: long enough to see the landing that follows a push-off (40 and 60 steps let Hopper-v5
         fall within 250 steps), short enough for the linearization to stay informative.
@@ -123,6 +126,7 @@ class TrajectoryPlanner:
             replan_every=mpc_replan_every,
             warm_start_mu=mpc_warm_start_mu,
             fd_fresh_steps=mpc_fd_fresh_steps,
+            cost_for_window=cost.for_window if isinstance(cost, WindowedCost) else None,
         )
         refine_settings = settings if refine_tolerance is None else replace(settings, tol_rel_cost=refine_tolerance)
         self._refiner = ILQG(dynamics, cost, refine_settings, temperature=temperature, mu_init=mu_init)
