@@ -14,7 +14,7 @@ from sb3_gps.dynamics.analytic import LinearDynamics
 from sb3_gps.dynamics.base import Array
 from sb3_gps.trajopt.ilqg import ILQGSettings
 from sb3_gps.trajopt.policy_kl import PolicyKLPenalty
-from sb3_gps.trajopt.teacher import ReplanningTeacher, TeacherSettings, guiding_penalty
+from sb3_gps.trajopt.teacher import ReplanningTeacher, TeacherSettings, guiding_penalty, label_curvature
 
 NX, NU = 4, 2
 
@@ -379,3 +379,21 @@ def test_jacobian_cache_serves_old_steps_and_refreshes_the_head():
     assert inner.rows == 6 + 2 + 3 and cache.reused_rows == 1
     np.testing.assert_array_equal(A_c, np.broadcast_to(A, A_c.shape))
     np.testing.assert_array_equal(B_c, np.broadcast_to(B, B_c.shape))
+
+
+def test_label_curvature_regularizes_only_the_steps_that_need_it():
+    rng = np.random.default_rng(3)
+    L = rng.standard_normal((3, NU, NU))
+    raw = L @ L.transpose(0, 2, 1) + 0.1 * np.eye(NU)
+    raw[1] = np.diag([2.0, -0.5])  # indefinite: this step alone needed mu > 0
+    reg = raw + 1e6 * np.eye(NU)
+    out = label_curvature(raw, reg)
+    assert out is not None
+    np.testing.assert_array_equal(out[[0, 2]], raw[[0, 2]])
+    np.testing.assert_array_equal(out[1], reg[1])
+    raw[2] = np.nan  # a non-finite step also takes the regularized curvature
+    out = label_curvature(raw, reg)
+    assert out is not None
+    np.testing.assert_array_equal(out[2], reg[2])
+    reg[1] = np.diag([1.0, -1.0])  # neither is positive definite at step 1
+    assert label_curvature(raw, reg) is None

@@ -34,7 +34,7 @@ from dataclasses import dataclass, field
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
-from numpy.typing import ArrayLike
+from numpy.typing import ArrayLike, NDArray
 
 from sb3_gps.costs.base import Cost, CostDerivatives
 from sb3_gps.dynamics.base import Array, Dynamics
@@ -258,6 +258,34 @@ class TeacherTimings:
         }
 
 
+def positive_definite_steps(Q: Array) -> NDArray[np.bool_]:
+    """Which of the symmetric matrices ``Q [T, n, n]`` are finite and positive definite ``[T]``."""
+    finite = np.all(np.isfinite(Q), axis=(1, 2))
+    ok = np.zeros(Q.shape[0], dtype=bool)
+    if np.any(finite):
+        ok[finite] = np.min(np.linalg.eigvalsh(Q[finite]), axis=1) > 0.0
+    return ok
+
+
+def label_curvature(Quu: Array, Quu_reg: Array) -> Array | None:
+    """The ``Q_uu [T, nu, nu]`` whose inverse is each step's label covariance: the unregularized one where it
+    is positive definite, and the regularized one (which the gains were computed with) only at the steps
+    where it is not; ``None`` if some step has neither.
+
+    Taking the regularized one at every step of a pass that needed ``mu > 0`` would add ``mu`` (which the
+    line search can drive to 1e6 and more) to the curvature of steps that never needed it, and give their
+    labels precisions many orders above the rest.
+
+    :param Quu: the backward pass' unregularized ``Q_uu`` ``[T, nu, nu]``.
+    :param Quu_reg: its regularized ``Q~_uu`` ``[T, nu, nu]``.
+    """
+    raw, reg = symmetrize(Quu), symmetrize(Quu_reg)
+    use_raw = positive_definite_steps(raw)
+    if not np.all(use_raw | positive_definite_steps(reg)):
+        return None
+    return np.where(use_raw[:, None, None], raw, reg)
+
+
 @dataclass
 class _Plan:
     """One window's plan: nominal ``X[H + 1]``, ``U[H]``, gains ``K[H]``, unregularized ``Q_uu[H]`` (PD),
@@ -436,25 +464,11 @@ class ReplanningTeacher:
         if not (np.all(np.isfinite(X)) and np.all(np.isfinite(U)) and np.all(np.isfinite(K))):
             logger.warning("ReplanningTeacher: plan is not finite")
             return None
-        Quu = symmetrize(bp.Quu)
-        if not self._positive_definite(Quu):
-            # The unregularized Q_uu of a pass that needed mu > 0; its regularized one is what the gains
-            # were computed with, so it is the consistent local curvature.
-            Quu = symmetrize(bp.Quu_reg)
-            if not self._positive_definite(Quu):
-                logger.warning("ReplanningTeacher: Q_uu of the plan cannot be factorized")
-                return None
+        Quu = label_curvature(bp.Quu, bp.Quu_reg)
+        if Quu is None:
+            logger.warning("ReplanningTeacher: Q_uu of the plan cannot be factorized")
+            return None
         return _Plan(start, np.array(X), np.array(U), np.array(K), Quu)
-
-    @staticmethod
-    def _positive_definite(Quu: Array) -> bool:
-        if not np.all(np.isfinite(Quu)):
-            return False
-        try:
-            np.linalg.cholesky(Quu)
-        except np.linalg.LinAlgError:
-            return False
-        return True
 
     def _record(self, res: ILQGResult | None) -> None:
         if res is None:
