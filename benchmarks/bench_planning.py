@@ -9,7 +9,9 @@ state; then time one full-horizon ``MujocoDynamics.linearize`` at the planned no
 linearization (goal: <= 150), the steps that pass the env's own health check when the nominal's actions are
 replayed through ``env.step`` with the motor noise off (the planner's noise-free model; goal: all T), and the
 mean forward velocity (the env's ``x_velocity``) against the cost's ``v*`` (goal: within 10 % of the
-thesis' 1.5 and 2.1 m/s).
+thesis' 1.5 and 2.1 m/s). The cost is the env's default (``sb3_gps.costs.default_cost``) unless ``--cost``
+overrides its terms; for a phased one (``sb3_gps/ThesisWalker2dPrancing-v0``: walk, then prance) each phase's
+mean velocity and torso height are reported against its targets.
 
 Also reported: the deepest ground penetration of the replayed healthy steps. For experiments the planner's
 settings (``--replan-every``, ``--horizon``, ``--iters``, ``--fresh``, ...), the cost (``--cost
@@ -56,11 +58,12 @@ def ground_contact(env: Any, x0: np.ndarray, U: np.ndarray) -> tuple[float, floa
 
 def bench_planning(env_id: str, T: int, start: str, seed: int, lin_reps: int, threads: int | None,
                    overrides: dict[str, Any], cost_overrides: dict[str, float],
-                   contacts: Any = None, ground: dict[str, float] | None = None) -> dict[str, Any]:
+                   contacts: Any = None, ground: dict[str, float] | None = None,
+                   inward_control_differences: bool = True) -> dict[str, Any]:
     import gymnasium as gym
 
     import sb3_gps  # noqa: F401  (registers the thesis models)
-    from sb3_gps.costs import LocomotionCost
+    from sb3_gps.costs import LocomotionCost, PhasedCost, default_cost
     from sb3_gps.dynamics import MujocoDynamics
     from sb3_gps.evaluation import replay_in_env
     from sb3_gps.trajopt.planner import TrajectoryPlanner
@@ -68,9 +71,11 @@ def bench_planning(env_id: str, T: int, start: str, seed: int, lin_reps: int, th
     made = gym.make(env_id)
     if contacts is not None:
         contacts.apply(made.unwrapped.model)  # type: ignore[attr-defined]
-    dyn = MujocoDynamics.from_env(made, n_threads=threads)
-    locomotion = LocomotionCost.for_env(env_id, **cost_overrides)
-    cost: Any = locomotion
+    dyn = MujocoDynamics.from_env(made, n_threads=threads, inward_control_differences=inward_control_differences)
+    # The env's default cost (a phased one for the prancing walker) unless the command line overrides its terms.
+    cost: Any = LocomotionCost.for_env(env_id, **cost_overrides) if cost_overrides else default_cost(made)
+    phased = cost if isinstance(cost, PhasedCost) else None
+    locomotion: Any = cost if phased is None else phased.before
     if ground:
         from sb3_gps.costs.ground import GroundPenetrationCost
 
@@ -115,6 +120,7 @@ def bench_planning(env_id: str, T: int, start: str, seed: int, lin_reps: int, th
         "start": "nominal" if start == "nominal" else f"reset seed {seed}",
         "threads": dyn.n_threads,
         "planner": planner.fingerprint(),
+        "inward_control_differences": inward_control_differences,
         "plan_seconds": plan_s,
         "mpc_seconds": plan.mpc_seconds,
         "refine_seconds": plan.refine_seconds,
@@ -135,6 +141,27 @@ def bench_planning(env_id: str, T: int, start: str, seed: int, lin_reps: int, th
         "thesis_target_velocity": THESIS_VSTAR.get(env_id, float("nan")),
         "cost": plan.cost,
     }
+    if phased is not None:
+        # Each phase's gait on its own: the mean forward velocity and torso height (qpos[1]) before and after
+        # the switch, against each phase's targets.
+        k = phased.switch_step
+        height = replay.states[1:, 1]
+        row["phases"] = [
+            {
+                "steps": [0, k],
+                "mean_velocity": float(np.mean(replay.x_velocity[:k])),
+                "mean_height": float(np.mean(height[:k])),
+                "target_velocity": float(phased.before.target_velocity),  # type: ignore[attr-defined]
+                "target_height": float(phased.before.target_height),  # type: ignore[attr-defined]
+            },
+            {
+                "steps": [k, T],
+                "mean_velocity": float(np.mean(replay.x_velocity[k:])),
+                "mean_height": float(np.mean(height[k:])),
+                "target_velocity": float(phased.after.target_velocity),  # type: ignore[attr-defined]
+                "target_height": float(phased.after.target_height),  # type: ignore[attr-defined]
+            },
+        ]
     dyn.close()
     row["_arrays"] = {"x0": x0, "X": plan.X, "U": plan.U, **plan.controller.to_arrays()}
     return row
@@ -164,6 +191,9 @@ def main() -> None:
                         help="solref (2) and solimp (5) set on every geom, instead of the model's")
     parser.add_argument("--ground", type=float, nargs=3, default=None, metavar=("WEIGHT", "ALLOWANCE", "BOUND"),
                         help="add a GroundPenetrationCost with these parameters")
+    parser.add_argument("--clamped-control-fd", action="store_true",
+                        help="MujocoDynamics(inward_control_differences=False): a control at its upper bound gets "
+                        "the clamped (zero) difference, as before 2026-12-24")
     parser.add_argument("--out", type=Path, default=Path("benchmarks/results/planning"))
     parser.add_argument("--name", default="bench_planning")
     parser.add_argument(
@@ -194,6 +224,7 @@ def main() -> None:
         row = bench_planning(
             env_id, args.T, args.start, args.seed, args.lin_reps, args.threads, overrides, cost_overrides, contacts,
             None if args.ground is None else dict(zip(("weight", "allowance", "bound"), args.ground, strict=True)),
+            inward_control_differences=not args.clamped_control_fd,
         )
         arrays = row.pop("_arrays")
         if args.save:
@@ -207,6 +238,13 @@ def main() -> None:
             f"{100 * row['deepest_penetration_m']:>8.1f}",
             flush=True,
         )
+        for phase in row.get("phases", []):
+            print(
+                f"  steps {phase['steps'][0]}-{phase['steps'][1]}: v_x {phase['mean_velocity']:.2f} "
+                f"(v* {phase['target_velocity']:.2f}), torso height {phase['mean_height']:.2f} "
+                f"(h* {phase['target_height']:.2f})",
+                flush=True,
+            )
     args.out.mkdir(parents=True, exist_ok=True)
     report = {"overrides": overrides, "cost_overrides": cost_overrides, "ground": args.ground, "rows": rows}
     (args.out / f"{args.name}.json").write_text(json.dumps(report, indent=2))

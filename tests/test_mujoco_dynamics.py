@@ -311,6 +311,23 @@ def test_controls_at_a_bound_are_differenced_into_the_box():
     dyn.close()
 
 
+def test_clamped_control_differences_give_the_zero_column_at_the_upper_bound_only():
+    """``inward_control_differences=False``: the forward difference as MuJoCo clamps it, zero at the upper bound;
+    inside the box and at the lower bound the same B as the default."""
+    inward = MujocoDynamics.from_env("InvertedPendulum-v5", n_threads=1)
+    clamped = MujocoDynamics.from_env("InvertedPendulum-v5", n_threads=1, inward_control_differences=False)
+    lo, hi = inward.control_bounds
+    U = np.array([[hi[0]], [lo[0]], [0.5]])
+    X = inward.rollout(inward.initial_state(seed=0), U)
+    _, B_in = inward.linearize(X, U)
+    A_cl, B_cl = clamped.linearize(X, U)
+    assert np.abs(B_cl[0]).max() == 0.0 and np.abs(B_in[0]).max() > 1e-2
+    np.testing.assert_array_equal(B_cl[1:], B_in[1:])
+    np.testing.assert_array_equal(A_cl, inward.linearize(X, U)[0])
+    inward.close()
+    clamped.close()
+
+
 def test_backward_pass_without_control_cost_succeeds_at_a_clamped_control():
     """The failure this direction fixes: with ``l_uu = 0`` a zero column of B leaves ``Q~_uu = l_uu + B^T (V_xx +
     mu I) B`` singular for every ``mu``; with the inner difference the regularized pass succeeds."""

@@ -110,9 +110,16 @@ class MujocoDynamics:
 
     :param env: a made Gymnasium env (wrappers allowed) whose ``unwrapped`` is a MuJoCo env.
     :param n_threads: threads for batched simulation; defaults to the number of CPU cores.
+    :param inward_control_differences: difference a control at its clamped upper bound into the box
+        (:func:`control_fd_directions`; the default). ``False`` gives the clamped difference, a zero column of
+        ``B`` there, as before 2026-12-24: measured with ``benchmarks/bench_planning.py``, the thesis walker's
+        planner settings (``THESIS_WALKER_SETTINGS``) were tuned under it and keep the walker up for 500 of 500
+        steps with it, 255 of 500 with the inward difference.
     """
 
-    def __init__(self, env: gym.Env[Any, Any], n_threads: int | None = None) -> None:
+    def __init__(
+        self, env: gym.Env[Any, Any], n_threads: int | None = None, *, inward_control_differences: bool = True
+    ) -> None:
         unwrapped = env.unwrapped
         model = getattr(unwrapped, "model", None)
         data = getattr(unwrapped, "data", None)
@@ -150,7 +157,7 @@ class MujocoDynamics:
         upper = np.where(limited, model.actuator_ctrlrange[:, 1], np.inf)
         self._bounds: tuple[Array, Array] | None = (lower, upper) if limited.any() else None
         # Where MuJoCo actually clamps the controls (what linearize's differences must stay inside).
-        self._clamp_bounds = control_bounds_of(model)
+        self._clamp_bounds = control_bounds_of(model) if inward_control_differences else None
         std = np.asarray(unwrapped.motor_noise_std, dtype=np.float64) if isinstance(unwrapped, NoisyMotors) else None
         if std is not None and std.shape != (self._nu,):
             raise ValueError(f"the env's motor_noise_std must have shape [nu={self._nu}], got {std.shape}")
@@ -191,12 +198,18 @@ class MujocoDynamics:
     # ------------------------------------------------------------------ construction
     @classmethod
     def from_env(
-        cls, env_or_id: str | gym.Env[Any, Any], n_threads: int | None = None, **make_kwargs: Any
+        cls,
+        env_or_id: str | gym.Env[Any, Any],
+        n_threads: int | None = None,
+        *,
+        inward_control_differences: bool = True,
+        **make_kwargs: Any,
     ) -> MujocoDynamics:
         """Build the dynamics of a registered env id or of an already-made env.
 
         :param env_or_id: a Gymnasium env id such as ``"Hopper-v5"``, or a made env.
         :param n_threads: threads for batched simulation; defaults to the number of CPU cores.
+        :param inward_control_differences: see :class:`MujocoDynamics`.
         :param make_kwargs: keyword arguments for ``gymnasium.make`` when an id is given.
         """
         if isinstance(env_or_id, str):
@@ -207,7 +220,7 @@ class MujocoDynamics:
             env = env_or_id
         else:
             raise TypeError(f"expected an env id or a gymnasium.Env, got {type(env_or_id).__name__}.")
-        return cls(env, n_threads=n_threads)
+        return cls(env, n_threads=n_threads, inward_control_differences=inward_control_differences)
 
     def draw_motor_noise(self, rng: np.random.Generator, n: int, T: int) -> Array | None:
         """Motor noise ``[n, T, nu]`` (control units) for ``n`` sample rollouts, or ``None`` if the env has
