@@ -3,7 +3,7 @@
 ``diagnose_mpc_gps.py`` tells coverage from fit. When it says fit (the policy disagrees with the teacher on the
 labels it was trained on), one cause is the optimizer: ``policy_fit_iterations`` L-BFGS iterations per
 iteration of training may stop far from the least-squares minimum. This script loads a saved model (its
-label buffer travels with it), continues the same precision-weighted fit (``MPCGuidedGPS._fit_policy``: the
+label buffer travels with it), continues the same precision-weighted fit (``MPCGuidedGPS.fit_labelled_policy``: the
 capped precisions, then the closed-form std) for each ``--iterations`` in turn, and after each reports the
 fit's loss, the error on the training labels (the diagnosis' measures) and the deterministic policy's
 episodes from held-out reset seeds. Before refitting, it measures how much the teacher's actions differ between
@@ -36,11 +36,10 @@ from diagnose_mpc_gps import label_errors  # noqa: E402
 
 def measure(model: Any, env_id: str, seeds: list[int], horizon: int) -> dict[str, Any]:
     """The policy's error on its training labels and its deterministic episodes from ``seeds``."""
-    from sb3_gps.algos.label_buffer import cap_precision
     from sb3_gps.evaluation import evaluate_policy_episodes
 
     labels = model.labels
-    precision = cap_precision(labels.precision, model._precision_ceiling())
+    precision = model.capped_label_precisions()
     errors = label_errors(model.policy.mean_numpy(labels.obs), labels.mean, precision)
     episodes = evaluate_policy_episodes(
         lambda o: model.predict(o, deterministic=True)[0], env_id, seeds, horizon=horizon, max_steps=horizon
@@ -113,9 +112,8 @@ def main(argv: Sequence[str] | None = None) -> None:
     rows = [{"refit_iterations": 0, "fit_seconds": 0.0, **measure(model, args.env, args.seeds, args.horizon)}]
     print(json.dumps(rows[-1]), flush=True)
     for k in args.iterations:
-        model.policy_fit_iterations = k
         t0 = time.perf_counter()
-        loss_before, loss_after, accepted = model._fit_policy()
+        loss_before, loss_after, accepted = model.fit_labelled_policy(k)
         rows.append({
             "refit_iterations": k,
             "fit_seconds": time.perf_counter() - t0,

@@ -204,6 +204,38 @@ def test_the_policy_fit_does_not_depend_on_the_scale_of_its_weights() -> None:
     np.testing.assert_allclose(fitted[1e-12], fitted[1e-3], rtol=1e-6, atol=1e-8)
 
 
+def test_fit_labelled_policy_continues_the_iteration_fit_with_more_iterations_and_keeps_the_setting() -> None:
+    """The public refit (benchmarks/refit_mpc_gps.py): the same capped, precision-weighted fit as an iteration's,
+    with the given L-BFGS budget for this call only."""
+    model = small_model(policy_fit_iterations=5)
+    with pytest.raises(ValueError, match="no labels"):
+        model.fit_labelled_policy()
+    model.learn(1)
+    assert model.labels is not None
+    n = 300
+    rng = np.random.default_rng(4)
+    obs = rng.normal(size=(n, model.labels.obs_dim))
+    targets = np.tanh(obs[:, :1] - obs[:, 1:2])
+    precision = np.ones((n, 1, 1))
+    precision[0] = 1e8  # capped to 100 x the median by both the refit and capped_label_precisions
+    model.labels = LabelBuffer(model.labels.obs_dim, 1, n)
+    model.labels.add(obs, targets, precision, iteration=0)
+    np.testing.assert_allclose(model.capped_label_precisions()[0], [[100.0]])
+    np.testing.assert_allclose(model.capped_label_precisions()[1:], precision[1:])
+    theta0 = model.policy.get_numpy()
+    short = model.fit_labelled_policy()
+    assert model.policy_fit_iterations == 5
+    model.policy.set_from_numpy(theta0)
+    long = model.fit_labelled_policy(300)
+    assert model.policy_fit_iterations == 5
+    assert short[0] == pytest.approx(long[0])  # the same loss from the same start
+    assert long[2] and long[1] < short[1]
+    # The closed-form std of the capped precisions: sigma^2 = N / sum(P).
+    assert float(model.policy.action_std()[0]) == pytest.approx(np.sqrt(n / (n - 1 + 100.0)))
+    with pytest.raises(ValueError, match="iterations"):
+        model.fit_labelled_policy(0)
+
+
 def test_non_finite_teacher_labels_never_reach_the_fit(monkeypatch: pytest.MonkeyPatch) -> None:
     model = small_model(temperature=1.0)  # no calibration, which would rebuild the teacher
     teacher = model.teacher()

@@ -69,6 +69,7 @@ from sb3_gps.algos.label_executor import (
     sum_timings,
 )
 from sb3_gps.algos.temperature import temperature_factor_for_covariances
+from sb3_gps.dynamics.base import Array
 from sb3_gps.policies.gaussian_mlp import GaussianMlpPolicy
 from sb3_gps.trajopt.policy_kl import gaussian_kl_to_precision
 from sb3_gps.trajopt.teacher import ReplanningTeacher, TeacherSettings, TeacherTimings
@@ -416,6 +417,40 @@ class MPCGuidedGPS(GuidedPolicySearch):
             logger.warning("MPCGuidedGPS: %d non-finite or indefinite teacher labels dropped", rejected)
         self.rejected_labels += rejected
         return rejected
+
+    def fit_labelled_policy(self, iterations: int | None = None) -> tuple[float, float, bool]:
+        """Fit the policy on the whole label buffer as an iteration does: the precision-weighted least squares of
+        its mean from the current parameters, with the capped precisions, then the closed-form std.
+
+        For diagnosis (``benchmarks/refit_mpc_gps.py``): a fit continued with more iterations tells whether
+        the optimizer's budget limits the policy.
+
+        :param iterations: L-BFGS iterations (default: ``policy_fit_iterations``).
+        :return: ``(initial loss, final loss, accepted)``.
+        :raises ValueError: if there are no labels yet, or ``iterations < 1``.
+        """
+        if self.labels is None or self.labels.obs.shape[0] == 0:
+            raise ValueError("MPCGuidedGPS.fit_labelled_policy: no labels to fit on (train or load a model first)")
+        if iterations is None:
+            return self._fit_policy()
+        if iterations < 1:
+            raise ValueError(f"iterations must be >= 1, got {iterations}")
+        kept = self.policy_fit_iterations
+        self.policy_fit_iterations = int(iterations)
+        try:
+            return self._fit_policy()
+        finally:
+            self.policy_fit_iterations = kept
+
+    def capped_label_precisions(self) -> Array:
+        """The label buffer's precisions ``[N, nu, nu]`` as the fit and the dual step use them (eigenvalues
+        clipped at ``label_precision_cap`` times the buffer's median).
+
+        :raises ValueError: if there are no labels yet.
+        """
+        if self.labels is None:
+            raise ValueError("MPCGuidedGPS.capped_label_precisions: no labels yet")
+        return cap_precision(self.labels.precision, self._precision_ceiling())
 
     def _fit_policy(self) -> tuple[float, float, bool]:
         """Precision-weighted least squares of the policy mean on every label, then the closed-form covariance."""
