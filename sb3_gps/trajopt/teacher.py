@@ -47,6 +47,8 @@ __all__ = [
     "GuidingPenalty",
     "WindowJacobianCache",
     "guiding_penalty",
+    "label_curvature",
+    "positive_definite_steps",
     "ReplanningTeacher",
     "TeacherLabel",
     "TeacherSettings",
