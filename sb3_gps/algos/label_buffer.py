@@ -11,6 +11,7 @@ from __future__ import annotations
 import numpy as np
 
 from sb3_gps.dynamics.base import Array
+from sb3_gps.trajopt.backward_pass import positive_definite_steps, symmetrize
 
 
 class LabelBuffer:
@@ -59,15 +60,9 @@ class LabelBuffer:
                 f"labels must be obs [N, {self.obs_dim}], mean [N, {self.action_dim}], precision "
                 f"[N, {self.action_dim}, {self.action_dim}]; got {obs.shape}, {mean.shape}, {precision.shape}"
             )
-        ok = (
-            np.all(np.isfinite(obs), axis=1)
-            & np.all(np.isfinite(mean), axis=1)
-            & np.all(np.isfinite(precision), axis=(1, 2))
-        )
         # A target weighted by an indefinite matrix would reward moving away from it.
-        sym = 0.5 * (precision + np.swapaxes(precision, 1, 2))
-        with np.errstate(invalid="ignore"):
-            ok &= np.all(np.linalg.eigvalsh(np.where(ok[:, None, None], sym, np.eye(self.action_dim))) > 0.0, axis=1)
+        sym = symmetrize(precision)
+        ok = np.all(np.isfinite(obs), axis=1) & np.all(np.isfinite(mean), axis=1) & positive_definite_steps(sym)
         self.obs = np.concatenate([self.obs, obs[ok]])[-self.capacity :]
         self.mean = np.concatenate([self.mean, mean[ok]])[-self.capacity :]
         self.precision = np.concatenate([self.precision, sym[ok]])[-self.capacity :]

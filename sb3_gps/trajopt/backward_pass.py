@@ -96,6 +96,19 @@ def symmetrize(M: Array) -> Array:
     return 0.5 * (M + np.swapaxes(M, -1, -2))
 
 
+def positive_definite_steps(Q: Array) -> BoolArray:
+    """Which of the symmetric matrices ``Q [T, n, n]`` are finite and positive definite.
+
+    :param Q: symmetric matrices ``[T, n, n]``.
+    :return: ``[T]`` booleans.
+    """
+    finite = np.all(np.isfinite(Q), axis=(1, 2))
+    ok = np.zeros(Q.shape[0], dtype=bool)
+    if np.any(finite):
+        ok[finite] = np.min(np.linalg.eigvalsh(Q[finite]), axis=1) > 0.0
+    return ok
+
+
 def backward_pass(
     fx: Array,
     fu: Array,

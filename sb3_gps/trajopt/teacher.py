@@ -34,11 +34,11 @@ from dataclasses import dataclass, field
 from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
-from numpy.typing import ArrayLike, NDArray
+from numpy.typing import ArrayLike
 
 from sb3_gps.costs.base import Cost, CostDerivatives
 from sb3_gps.dynamics.base import Array, Dynamics
-from sb3_gps.trajopt.backward_pass import symmetrize
+from sb3_gps.trajopt.backward_pass import positive_definite_steps, symmetrize
 from sb3_gps.trajopt.ilqg import ILQG, ILQGResult, ILQGSettings
 from sb3_gps.trajopt.mpc import WindowJacobianCache, plan_feedback, shifted_plan
 from sb3_gps.trajopt.policy_kl import PolicyKLPenalty, PolicyMean, PolicyMeanJacobian, StateAdd
@@ -48,7 +48,6 @@ __all__ = [
     "WindowJacobianCache",
     "guiding_penalty",
     "label_curvature",
-    "positive_definite_steps",
     "ReplanningTeacher",
     "TeacherLabel",
     "TeacherSettings",
@@ -258,15 +257,6 @@ class TeacherTimings:
             "line_search": self.line_search_s / n,
             "other": self.other_s / n,
         }
-
-
-def positive_definite_steps(Q: Array) -> NDArray[np.bool_]:
-    """Which of the symmetric matrices ``Q [T, n, n]`` are finite and positive definite ``[T]``."""
-    finite = np.all(np.isfinite(Q), axis=(1, 2))
-    ok = np.zeros(Q.shape[0], dtype=bool)
-    if np.any(finite):
-        ok[finite] = np.min(np.linalg.eigvalsh(Q[finite]), axis=1) > 0.0
-    return ok
 
 
 def label_curvature(Quu: Array, Quu_reg: Array) -> Array | None:
