@@ -29,6 +29,7 @@ from typing import Any
 
 import gymnasium as gym
 import numpy as np
+from scipy.spatial import cKDTree
 
 sys.path.insert(0, str(Path(__file__).parent))
 from diagnose_mpc_gps import label_errors  # noqa: E402
@@ -63,10 +64,12 @@ def label_consistency(model: Any, sample: int, seed: int = 0) -> list[dict[str, 
     labels = model.labels
     z = (labels.obs - labels.obs.mean(0)) / (labels.obs.std(0) + 1e-8)
     idx = np.random.default_rng(seed).choice(len(z), min(sample, len(z)), replace=False)
-    d2 = ((z[idx, None, :] - z[None, :, :]) ** 2).sum(-1)
-    d2[np.arange(len(idx)), idx] = np.inf
-    nearest = np.argmin(d2, axis=1)
-    dist = np.sqrt(d2[np.arange(len(idx)), nearest])
+    # The two nearest buffer labels of each sampled one: itself and its neighbour (a k-d tree, not the dense
+    # [sample, N, d] differences).
+    dists, hits = cKDTree(z).query(z[idx], k=2)
+    own = hits[:, 0] == idx
+    nearest = np.where(own, hits[:, 1], hits[:, 0])
+    dist = np.where(own, dists[:, 1], dists[:, 0])
     pair_diff = labels.mean[idx] - labels.mean[nearest]
     policy_err = model.policy.mean_numpy(labels.obs[idx]) - labels.mean[idx]
     bands = []
