@@ -59,7 +59,7 @@ def ground_contact(env: Any, x0: np.ndarray, U: np.ndarray) -> tuple[float, floa
 def bench_planning(env_id: str, T: int, start: str, seed: int, lin_reps: int, threads: int | None,
                    overrides: dict[str, Any], cost_overrides: dict[str, float],
                    contacts: Any = None, ground: dict[str, float] | None = None,
-                   inward_control_differences: bool = True) -> dict[str, Any]:
+                   inward_control_differences: bool | None = None) -> dict[str, Any]:
     import gymnasium as gym
 
     import sb3_gps  # noqa: F401  (registers the thesis models)
@@ -120,7 +120,7 @@ def bench_planning(env_id: str, T: int, start: str, seed: int, lin_reps: int, th
         "start": "nominal" if start == "nominal" else f"reset seed {seed}",
         "threads": dyn.n_threads,
         "planner": planner.fingerprint(),
-        "inward_control_differences": inward_control_differences,
+        "inward_control_differences": dyn.inward_control_differences,
         "plan_seconds": plan_s,
         "mpc_seconds": plan.mpc_seconds,
         "refine_seconds": plan.refine_seconds,
@@ -191,9 +191,12 @@ def main() -> None:
                         help="solref (2) and solimp (5) set on every geom, instead of the model's")
     parser.add_argument("--ground", type=float, nargs=3, default=None, metavar=("WEIGHT", "ALLOWANCE", "BOUND"),
                         help="add a GroundPenetrationCost with these parameters")
-    parser.add_argument("--clamped-control-fd", action="store_true",
-                        help="MujocoDynamics(inward_control_differences=False): a control at its upper bound gets "
-                        "the clamped (zero) difference, as before 2026-12-24")
+    parser.add_argument("--control-fd", choices=("env", "inward", "clamped"), default="env",
+                        help="the finite difference of a control at its upper bound: the env's own choice "
+                        "(MujocoDynamics' default: clamped on the thesis models, inward elsewhere), inward, or "
+                        "clamped (a zero column of B)")
+    parser.add_argument("--clamped-control-fd", action="store_const", const="clamped", dest="control_fd",
+                        help="the same as --control-fd clamped")
     parser.add_argument("--out", type=Path, default=Path("benchmarks/results/planning"))
     parser.add_argument("--name", default="bench_planning")
     parser.add_argument(
@@ -224,7 +227,7 @@ def main() -> None:
         row = bench_planning(
             env_id, args.T, args.start, args.seed, args.lin_reps, args.threads, overrides, cost_overrides, contacts,
             None if args.ground is None else dict(zip(("weight", "allowance", "bound"), args.ground, strict=True)),
-            inward_control_differences=not args.clamped_control_fd,
+            inward_control_differences={"env": None, "inward": True, "clamped": False}[args.control_fd],
         )
         arrays = row.pop("_arrays")
         if args.save:
@@ -246,7 +249,8 @@ def main() -> None:
                 flush=True,
             )
     args.out.mkdir(parents=True, exist_ok=True)
-    report = {"overrides": overrides, "cost_overrides": cost_overrides, "ground": args.ground, "rows": rows}
+    report = {"overrides": overrides, "cost_overrides": cost_overrides, "ground": args.ground,
+              "contacts": args.contacts, "rows": rows}
     (args.out / f"{args.name}.json").write_text(json.dumps(report, indent=2))
 
 

@@ -328,6 +328,32 @@ def test_clamped_control_differences_give_the_zero_column_at_the_upper_bound_onl
     clamped.close()
 
 
+def test_the_env_chooses_the_control_difference_unless_the_caller_does():
+    """The thesis models declare the clamped difference (their planner settings were tuned under it), the stock
+    envs take the inward one, and an explicit argument overrides either; the choice shows in ``B`` at a control
+    held at its upper bound."""
+    import sb3_gps  # noqa: F401  (registers the thesis models)
+
+    thesis = MujocoDynamics.from_env("sb3_gps/ThesisWalker2d-v0", n_threads=1)
+    stock = MujocoDynamics.from_env("Walker2d-v5", n_threads=1)
+    thesis_inward = MujocoDynamics.from_env("sb3_gps/ThesisWalker2d-v0", n_threads=1, inward_control_differences=True)
+    stock_clamped = MujocoDynamics.from_env("Walker2d-v5", n_threads=1, inward_control_differences=False)
+    assert (thesis.inward_control_differences, stock.inward_control_differences) == (False, True)
+    assert (thesis_inward.inward_control_differences, stock_clamped.inward_control_differences) == (True, False)
+    for clamped, inward in ((thesis, thesis_inward), (stock_clamped, stock)):
+        lo, hi = clamped.control_bounds
+        U = np.tile(0.5 * (lo + hi), (2, 1))
+        U[:, 0] = hi[0]
+        X = clamped.rollout(clamped.initial_state(seed=0), U)
+        _, B_clamped = clamped.linearize(X, U)
+        _, B_inward = inward.linearize(X, U)
+        assert np.abs(B_clamped[:, :, 0]).max() == 0.0
+        assert np.abs(B_inward[:, :, 0]).max() > 1e-3
+        np.testing.assert_array_equal(B_clamped[:, :, 1:], B_inward[:, :, 1:])
+    for dyn in (thesis, stock, thesis_inward, stock_clamped):
+        dyn.close()
+
+
 def test_backward_pass_without_control_cost_succeeds_at_a_clamped_control():
     """The failure this direction fixes: with ``l_uu = 0`` a zero column of B leaves ``Q~_uu = l_uu + B^T (V_xx +
     mu I) B`` singular for every ``mu``; with the inner difference the regularized pass succeeds."""

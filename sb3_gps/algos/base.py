@@ -338,6 +338,7 @@ class GuidedPolicySearch(BaseAlgorithm):
             env_kwargs=canonical_json({} if spec is None else dict(spec.kwargs)),
             model_digest=dyn.model_digest(),
             frame_skip=dyn.frame_skip,
+            control_differences="inward" if dyn.inward_control_differences else "clamped",
             x0_digest=array_digest(x0),
             horizon=self.horizon,
             cost=cost_fingerprint(cost, dyn.nx, dyn.nu, x0),

@@ -98,6 +98,19 @@ class NoisyMotors(Protocol):
 
 
 @runtime_checkable
+class ControlDifferencePreference(Protocol):
+    """An env that chooses how finite differences treat a control at its clamped upper bound (e.g. the thesis
+    models, :mod:`sb3_gps.envs.thesis_models`); :class:`~sb3_gps.dynamics.mujoco.MujocoDynamics` follows it
+    unless its own ``inward_control_differences`` argument is given."""
+
+    @property
+    def inward_control_differences(self) -> bool:
+        """``True``: difference a control at its upper bound into the box; ``False``: the clamped (zero)
+        difference there."""
+        ...
+
+
+@runtime_checkable
 class FeedbackPolicy(Protocol):
     """A time-indexed feedback policy ``u_t = pi_t(x_t, noise_t)`` over a fixed number of steps.
 

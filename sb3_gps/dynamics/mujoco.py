@@ -31,7 +31,7 @@ import mujoco
 import numpy as np
 from mujoco import rollout as mj_rollout
 
-from sb3_gps.dynamics.base import NoisyMotors, as_policy_list
+from sb3_gps.dynamics.base import ControlDifferencePreference, NoisyMotors, as_policy_list
 from sb3_gps.dynamics.tangent import Array, JointLayout
 
 if TYPE_CHECKING:
@@ -110,15 +110,23 @@ class MujocoDynamics:
 
     :param env: a made Gymnasium env (wrappers allowed) whose ``unwrapped`` is a MuJoCo env.
     :param n_threads: threads for batched simulation; defaults to the number of CPU cores.
-    :param inward_control_differences: difference a control at its clamped upper bound into the box
-        (:func:`control_fd_directions`; the default). ``False`` gives the clamped difference, a zero column of
-        ``B`` there, as before 2026-12-24: measured with ``benchmarks/bench_planning.py``, the thesis walker's
-        planner settings (``THESIS_WALKER_SETTINGS``) were tuned under it and keep the walker up for 500 of 500
-        steps with it, 255 of 500 with the inward difference.
+    :param inward_control_differences: ``True`` differences a control at its clamped upper bound into the box
+        (:func:`control_fd_directions`); ``False`` gives the clamped difference, a zero column of ``B`` there.
+        ``None`` (the default) takes the env's own choice where its ``unwrapped`` declares one
+        (:class:`~sb3_gps.dynamics.base.ControlDifferencePreference`), and ``True`` otherwise. The thesis
+        models declare ``False``: their planner settings (``THESIS_WALKER_SETTINGS`` and the hopper's) were
+        tuned under the clamped difference, and with the inward one the thesis walker's plan falls at step 255
+        of 500 instead of walking all 500 (``benchmarks/bench_planning.py``,
+        ``benchmarks/results/planning/README.md``). The stock envs take the inward difference, without which a
+        planner with no control cost (InvertedPendulum) meets a singular ``Q_uu``.
     """
 
     def __init__(
-        self, env: gym.Env[Any, Any], n_threads: int | None = None, *, inward_control_differences: bool = True
+        self,
+        env: gym.Env[Any, Any],
+        n_threads: int | None = None,
+        *,
+        inward_control_differences: bool | None = None,
     ) -> None:
         unwrapped = env.unwrapped
         model = getattr(unwrapped, "model", None)
@@ -157,7 +165,15 @@ class MujocoDynamics:
         upper = np.where(limited, model.actuator_ctrlrange[:, 1], np.inf)
         self._bounds: tuple[Array, Array] | None = (lower, upper) if limited.any() else None
         # Where MuJoCo actually clamps the controls (what linearize's differences must stay inside).
-        self._clamp_bounds = control_bounds_of(model) if inward_control_differences else None
+        if inward_control_differences is None:
+            inward_control_differences = (
+                bool(unwrapped.inward_control_differences)
+                if isinstance(unwrapped, ControlDifferencePreference)
+                else True
+            )
+        #: Whether a control at its clamped upper bound is differenced into the box (see the class docstring).
+        self.inward_control_differences = bool(inward_control_differences)
+        self._clamp_bounds = control_bounds_of(model) if self.inward_control_differences else None
         std = np.asarray(unwrapped.motor_noise_std, dtype=np.float64) if isinstance(unwrapped, NoisyMotors) else None
         if std is not None and std.shape != (self._nu,):
             raise ValueError(f"the env's motor_noise_std must have shape [nu={self._nu}], got {std.shape}")
@@ -202,7 +218,7 @@ class MujocoDynamics:
         env_or_id: str | gym.Env[Any, Any],
         n_threads: int | None = None,
         *,
-        inward_control_differences: bool = True,
+        inward_control_differences: bool | None = None,
         **make_kwargs: Any,
     ) -> MujocoDynamics:
         """Build the dynamics of a registered env id or of an already-made env.

@@ -130,6 +130,11 @@ class _ThesisModel:
     """Physics steps per control step that make the thesis' time step."""
     thesis_contacts: ClassVar[ContactSmoothing | None]
     """The variant's smoothed contacts (``None``: a model without ground contact)."""
+    inward_control_differences: ClassVar[bool] = False
+    """The finite difference of a control at its upper bound that the models' planner settings were tuned
+    under (:class:`~sb3_gps.dynamics.base.ControlDifferencePreference`): the clamped one, a zero column of
+    ``B``. With the inward difference the thesis walker's plan falls at step 255 of 500
+    (``benchmarks/results/planning/README.md``)."""
     model: mujoco.MjModel
     np_random: np.random.Generator
 

@@ -76,6 +76,8 @@ class PlanKey:
     :param env_kwargs: the env's make kwargs as canonical JSON.
     :param model_digest: SHA-256 of the compiled MuJoCo model (``mj_saveModel``).
     :param frame_skip: simulation steps per env step.
+    :param control_differences: how the dynamics difference a control at its upper bound, ``"inward"`` or
+        ``"clamped"`` (:class:`~sb3_gps.dynamics.mujoco.MujocoDynamics`): the planned gait depends on it.
     :param x0_digest: SHA-256 of the condition's state bytes (float64).
     :param horizon: the trajectory length ``T``.
     :param cost: :func:`cost_fingerprint` of the cost.
@@ -88,6 +90,7 @@ class PlanKey:
     env_kwargs: str
     model_digest: str
     frame_skip: int
+    control_differences: str
     x0_digest: str
     horizon: int
     cost: str
