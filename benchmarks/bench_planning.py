@@ -79,7 +79,12 @@ def bench_planning(env_id: str, T: int, start: str, seed: int, lin_reps: int, th
     if ground:
         from sb3_gps.costs.ground import GroundPenetrationCost
 
-        cost = cost + GroundPenetrationCost(made.unwrapped.model, **ground)  # type: ignore[attr-defined]
+        cost = cost + GroundPenetrationCost(
+            made.unwrapped.model,  # type: ignore[attr-defined]
+            allowance=ground["allowance"],
+            bound=ground["bound"],
+            weight=ground["weight"],
+        )
     if overrides:
         kwargs = dict(TrajectoryPlanner.env_settings(env_id))
         kwargs.update(overrides)
