@@ -137,6 +137,23 @@ def test_env_model_kwargs_and_version_miss(
     assert len(planner_calls) == n + 6
 
 
+def test_the_control_difference_at_the_bounds_is_part_of_the_key(
+    tmp_path: Path, planner_calls: list[np.ndarray]
+) -> None:
+    """The same model and states, differenced at a clamped control with the zero column instead of inward (an env
+    that declares it, as the thesis models do), plan again: the planned gait depends on it."""
+    _model(tmp_path)._initial_controllers()
+    n = len(planner_calls)
+    env = gym.make(ENV)
+    env.unwrapped.inward_control_differences = False  # type: ignore[attr-defined]
+    clamped = _model(tmp_path, env=env)
+    assert clamped._dyn().inward_control_differences is False
+    clamped._initial_controllers()
+    assert len(planner_calls) == n + 2
+    assert clamped.plan_cache is not None and clamped.plan_cache.hits == 0
+    assert len(list(tmp_path.glob("*.npz"))) == 4
+
+
 def test_corrupted_or_foreign_files_are_misses_with_a_warning(
     tmp_path: Path, planner_calls: list[np.ndarray], caplog: pytest.LogCaptureFixture
 ) -> None:
