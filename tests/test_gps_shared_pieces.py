@@ -169,6 +169,22 @@ def test_policy_states_quantile_sets_where_the_policys_own_states_train_it(demos
     assert everywhere._steps_inside_marginal(0, X) == T
     X[12:] = np.nan
     assert everywhere._steps_inside_marginal(0, X) == 12
+    # A marginal grown to 1e20 along one direction from step 4 (an unstable linearization: S_t + 1e-8 I is singular
+    # in float64) still gates the rollout, 1e9 along that direction is inside it, and a step whose marginal is not
+    # finite is outside; neither raises.
+    covs = gated.state_covs[0]
+    v = np.ones(covs.shape[1]) / np.sqrt(covs.shape[1])
+    grown = np.array(covs)
+    grown[4:] += 1e20 * np.outer(v, v)
+    grown[9] = np.inf
+    gated.state_covs[0] = grown
+    X = np.array(gated.controllers[0].X_ref)
+    X[4:] += 1e9 * v
+    assert gated._steps_inside_marginal(0, X) == 9
+    X[6, 0] += 1e4  # off that direction: outside, since S_6 is not inflated there
+    X[6, 1] -= 1e4
+    assert gated._steps_inside_marginal(0, X) == 6
+    gated.state_covs[0] = covs
 
     # The next fit sees the marginal samples plus every step of each condition's own rollout.
     seen = []

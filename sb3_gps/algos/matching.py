@@ -259,8 +259,8 @@ class DistributionMatchingGPS(GuidedPolicySearch):
 
         Inside means a squared Mahalanobis distance under ``S_t`` (plus a small floor) within the
         :attr:`policy_states_quantile` chi-square quantile; the rollout is cut at the first step outside, where
-        q_i's linear feedback stops being a meaningful target. With ``policy_states_quantile=None``, every
-        leading finite step counts.
+        q_i's linear feedback stops being a meaningful target. A step whose ``S_t`` is not finite counts as
+        outside. With ``policy_states_quantile=None``, every leading finite step counts.
         """
         dyn, q, T = self._dyn(), self.controllers[i], self.horizon
         if not np.all(np.isfinite(X[:T])):
@@ -269,8 +269,19 @@ class DistributionMatchingGPS(GuidedPolicySearch):
         if self.policy_states_quantile is None:
             return T
         dx = dyn.state_diff(q.X_ref[:T], X[:T])
-        S = self.state_covs[i][:T] + 1e-8 * np.eye(dyn.ndx)
-        m2 = np.einsum("ti,ti->t", dx, np.linalg.solve(S, dx[..., None])[..., 0])
+        m2 = np.full(T, np.inf)
+        S = self.state_covs[i][:T]
+        finite = np.all(np.isfinite(S), axis=(1, 2))
+        if finite.any():
+            eigvals, eigvecs = np.linalg.eigh(0.5 * (S[finite] + np.swapaxes(S[finite], 1, 2)))
+            # The floor grows with each step's largest variance: a marginal grown huge along one direction (an
+            # unstable linearization, seen on Swimmer-v5 under the stock-reward cost) swallows an absolute 1e-8 in
+            # round-off and leaves S_t + 1e-8 I singular. 1e-14 of it stays above eigh's round-off (about 2e-16
+            # of the largest eigenvalue).
+            eigvals = np.maximum(eigvals, 0.0)
+            floor = np.maximum(1e-8, 1e-14 * eigvals.max(axis=1, keepdims=True))
+            proj = np.einsum("tji,tj->ti", eigvecs, dx[finite])
+            m2[finite] = np.sum(proj**2 / (eigvals + floor), axis=1)
         outside = np.flatnonzero(m2 > chi2.ppf(self.policy_states_quantile, dyn.ndx))
         return int(outside[0]) if outside.size else T
 
