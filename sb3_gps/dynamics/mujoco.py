@@ -164,7 +164,6 @@ class MujocoDynamics:
         lower = np.where(limited, model.actuator_ctrlrange[:, 0], -np.inf)
         upper = np.where(limited, model.actuator_ctrlrange[:, 1], np.inf)
         self._bounds: tuple[Array, Array] | None = (lower, upper) if limited.any() else None
-        # Where MuJoCo actually clamps the controls (what linearize's differences must stay inside).
         if inward_control_differences is None:
             inward_control_differences = (
                 bool(unwrapped.inward_control_differences)
@@ -173,6 +172,7 @@ class MujocoDynamics:
             )
         #: Whether a control at its clamped upper bound is differenced into the box (see the class docstring).
         self.inward_control_differences = bool(inward_control_differences)
+        # Where MuJoCo actually clamps the controls (what linearize's differences must stay inside).
         self._clamp_bounds = control_bounds_of(model) if self.inward_control_differences else None
         std = np.asarray(unwrapped.motor_noise_std, dtype=np.float64) if isinstance(unwrapped, NoisyMotors) else None
         if std is not None and std.shape != (self._nu,):
