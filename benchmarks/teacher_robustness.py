@@ -219,6 +219,7 @@ def main() -> None:
             "fd_fresh_steps": settings.fd_fresh_steps,
         },
         "cost": repr(teacher.cost),
+        "inward_control_differences": teacher.dynamics.inward_control_differences,
         "cost_overrides": overrides,
         "contacts": args.contacts,
         "ground": args.ground,
