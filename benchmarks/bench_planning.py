@@ -63,7 +63,7 @@ def bench_planning(env_id: str, T: int, start: str, seed: int, lin_reps: int, th
     import gymnasium as gym
 
     import sb3_gps  # noqa: F401  (registers the thesis models)
-    from sb3_gps.costs import LocomotionCost, PhasedCost, default_cost
+    from sb3_gps.costs import GroundPenetrationCost, LocomotionCost, PhasedCost, SumCost, default_cost
     from sb3_gps.dynamics import MujocoDynamics
     from sb3_gps.evaluation import replay_in_env
     from sb3_gps.trajopt.planner import TrajectoryPlanner
@@ -74,11 +74,16 @@ def bench_planning(env_id: str, T: int, start: str, seed: int, lin_reps: int, th
     dyn = MujocoDynamics.from_env(made, n_threads=threads, inward_control_differences=inward_control_differences)
     # The env's default cost (a phased one for the prancing walker) unless the command line overrides its terms.
     cost: Any = LocomotionCost.for_env(env_id, **cost_overrides) if cost_overrides else default_cost(made)
-    phased = cost if isinstance(cost, PhasedCost) else None
-    locomotion: Any = cost if phased is None else phased.before
+    if cost_overrides and (declared := GroundPenetrationCost.declared_by(made)) is not None:
+        cost = cost + declared  # the env's own penetration term stays unless --ground replaces it
+    # The motion term (a default cost may add the env's ground penalty to it) reports the velocity targets.
+    terms = cost.terms if isinstance(cost, SumCost) else (cost,)
+    motion = next(t for t in terms if isinstance(t, (LocomotionCost, PhasedCost)))
+    phased = motion if isinstance(motion, PhasedCost) else None
+    locomotion: Any = motion if phased is None else phased.before
     if ground:
-        from sb3_gps.costs.ground import GroundPenetrationCost
-
+        # --ground replaces the env's declared penetration term.
+        cost = SumCost([t for t in terms if not isinstance(t, GroundPenetrationCost)] or [motion])
         cost = cost + GroundPenetrationCost(
             made.unwrapped.model,  # type: ignore[attr-defined]
             allowance=ground["allowance"],

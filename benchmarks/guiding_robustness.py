@@ -159,11 +159,13 @@ def main() -> None:
     if args.control_weight is not None:
         overrides["control_weight"] = args.control_weight
     cost: Any = LocomotionCost.for_env(args.env, **overrides)
-    if args.ground is not None:
-        from sb3_gps.costs.ground import GroundPenetrationCost
+    from sb3_gps.costs.ground import GroundPenetrationCost
 
+    if args.ground is not None:  # replaces the penalty that the env declares for its contacts, if any
         weight, allowance, bound = args.ground
         cost = cost + GroundPenetrationCost(env.unwrapped.model, weight=weight, allowance=allowance, bound=bound)  # type: ignore[attr-defined]
+    elif (declared := GroundPenetrationCost.declared_by(env)) is not None:
+        cost = cost + declared
     health = gym_health_ranges(args.env)
     T = args.T
     x0 = dyn.initial_state(seed=args.seed)

@@ -15,6 +15,7 @@ from sb3_gps.costs import (
     BaseCost,
     Cost,
     CostDerivatives,
+    GroundPenetrationCost,
     LocomotionCost,
     PhasedCost,
     QuadraticCost,
@@ -725,7 +726,10 @@ def test_the_prancing_walker_switches_to_its_prance_after_2_5_seconds() -> None:
     assert isinstance(cost, PhasedCost)
     assert cost.switch_step == 250  # 2.5 s at the thesis walker's 0.01 s
     walk, prance = cost.before, cost.after
-    assert isinstance(walk, LocomotionCost) and isinstance(prance, LocomotionCost)
+    # Each phase carries the thesis walker's declared penetration penalty (its default cost's second term).
+    assert isinstance(walk, SumCost) and isinstance(prance, SumCost)
+    assert [type(t) for t in walk.terms] == [LocomotionCost, GroundPenetrationCost] == [type(t) for t in prance.terms]
+    walk, prance = walk.terms[0], prance.terms[0]
     assert walk.target_velocity == LocomotionCost.for_env("sb3_gps/ThesisWalker2d-v0").target_velocity
     assert (prance.target_velocity, prance.target_height, prance.height_weight) == (1.0, 1.35, 30.0)
     assert [b.weight for b in prance.barriers] == [b.weight for b in walk.barriers]

@@ -10,18 +10,18 @@ from gymnasium.utils.env_checker import check_env
 
 import sb3_gps  # noqa: F401  (registers the ids)
 from sb3_gps.dynamics import MujocoDynamics
-from sb3_gps.envs.thesis_models import SMOOTH_CONTACTS, ContactSmoothing, MotorNoise
+from sb3_gps.envs.thesis_models import SMOOTH_CONTACTS, WALKER_CONTACTS, ContactSmoothing, MotorNoise
 
 MODELS = {
-    "sb3_gps/ThesisSwimmer-v0": ("Swimmer-v5", 0.05, False),
-    "sb3_gps/ThesisHopper-v0": ("Hopper-v5", 0.02, True),
-    "sb3_gps/ThesisWalker2d-v0": ("Walker2d-v5", 0.01, True),
+    "sb3_gps/ThesisSwimmer-v0": ("Swimmer-v5", 0.05, None),
+    "sb3_gps/ThesisHopper-v0": ("Hopper-v5", 0.02, SMOOTH_CONTACTS),
+    "sb3_gps/ThesisWalker2d-v0": ("Walker2d-v5", 0.01, WALKER_CONTACTS),
 }
 
 
 @pytest.mark.parametrize("env_id", sorted(MODELS))
 def test_thesis_model_makes_passes_check_env_and_has_the_thesis_step_horizon_and_contacts(env_id):
-    stock_id, dt, smoothed = MODELS[env_id]
+    stock_id, dt, contacts = MODELS[env_id]
     env = gym.make(env_id)
     assert env.spec is not None and env.spec.max_episode_steps == 500
     u = env.unwrapped
@@ -29,9 +29,9 @@ def test_thesis_model_makes_passes_check_env_and_has_the_thesis_step_horizon_and
     stock = gym.make(stock_id).unwrapped
     assert u.model.opt.timestep == stock.model.opt.timestep  # same integrator step, longer control step
     assert env.observation_space == stock.observation_space and env.action_space == stock.action_space
-    if smoothed:
-        np.testing.assert_array_equal(u.model.geom_solref, np.tile(SMOOTH_CONTACTS.solref, (u.model.ngeom, 1)))
-        np.testing.assert_array_equal(u.model.geom_solimp, np.tile(SMOOTH_CONTACTS.solimp, (u.model.ngeom, 1)))
+    if contacts is not None:
+        np.testing.assert_array_equal(u.model.geom_solref, np.tile(contacts.solref, (u.model.ngeom, 1)))
+        np.testing.assert_array_equal(u.model.geom_solimp, np.tile(contacts.solimp, (u.model.ngeom, 1)))
         assert not np.array_equal(stock.model.geom_solref, u.model.geom_solref)
         rough = gym.make(env_id, smooth_contacts=False).unwrapped
         np.testing.assert_array_equal(rough.model.geom_solref, stock.model.geom_solref)
@@ -106,3 +106,43 @@ def test_contact_parameters_from_a_command_lines_seven_numbers():
     assert ContactSmoothing.from_values(values) == SMOOTH_CONTACTS
     with pytest.raises(ValueError, match="7 numbers, got 6"):
         ContactSmoothing.from_values(values[:6])
+
+
+def test_the_walkers_default_cost_adds_the_penetration_penalty_it_declares():
+    """The thesis walkers' default cost is their motion cost plus a GroundPenetrationCost with the declared
+    parameters; the hopper, the swimmer and the stock walker declare none. The sum's value is checked against
+    its two terms on a state with a foot 2.5 cm into the floor, where only the penalty's hinge is active."""
+    from sb3_gps.costs import GroundPenetrationCost, LocomotionCost, PhasedCost, SumCost, default_cost
+    from sb3_gps.envs.thesis_models import WALKER_GROUND_PENALTY
+
+    walker = default_cost("sb3_gps/ThesisWalker2d-v0")
+    prancing = default_cost("sb3_gps/ThesisWalker2dPrancing-v0")
+    # The prancing walker's penalty sits inside each phase, so that the cost stays a PhasedCost (MPC windows).
+    assert isinstance(prancing, PhasedCost)
+    for cost in (walker, prancing.before, prancing.after):
+        assert isinstance(cost, SumCost) and len(cost.terms) == 2
+        motion, ground = cost.terms
+        assert isinstance(motion, LocomotionCost) and isinstance(ground, GroundPenetrationCost)
+        assert (ground.weight, ground.allowance, ground.bound) == (
+            WALKER_GROUND_PENALTY.weight,
+            WALKER_GROUND_PENALTY.allowance,
+            WALKER_GROUND_PENALTY.bound,
+        )
+    for env_id in ("sb3_gps/ThesisHopper-v0", "sb3_gps/ThesisSwimmer-v0", "Walker2d-v5"):
+        assert isinstance(default_cost(env_id), LocomotionCost), env_id
+        assert GroundPenetrationCost.declared_by(gym.make(env_id)) is None
+
+    env = gym.make("sb3_gps/ThesisWalker2d-v0", motor_noise=0.0)
+    dyn = MujocoDynamics.from_env(env, n_threads=1)
+    x = dyn.initial_state(seed=0)
+    cost = default_cost(env)
+    motion, ground = cost.terms
+    # Lower the whole walker until its lowest end sphere is 2.5 cm deep: half-way along the hinge.
+    X = np.repeat(x[None], 2, axis=0)
+    depth0 = float(np.max(ground._depths(X[:, : env.unwrapped.model.nq], jacobians=False)[0]))
+    U = np.zeros((1, dyn.nu))
+    np.testing.assert_array_equal(ground.value(X, U), 0.0)  # the reset pose sits above the allowance
+    X[:, 1] -= 0.025 - depth0
+    total = cost.value(X, U)
+    np.testing.assert_allclose(total, motion.value(X, U) + ground.value(X, U), rtol=1e-12)
+    assert ground.value(X, U)[0] >= 10.0 * 0.5**2 - 1e-9  # at least one sphere half-way along: 10 * 0.5^2

@@ -2,7 +2,7 @@
 stock-reward and phased (time-switched) costs."""
 
 from sb3_gps.costs.base import BaseCost, Cost, CostDerivatives, ScaledCost, SumCost, check_trajectory
-from sb3_gps.costs.ground import GroundPenetrationCost
+from sb3_gps.costs.ground import GroundPenalty, GroundPenaltyPreference, GroundPenetrationCost
 from sb3_gps.costs.locomotion import (
     BarrierTerm,
     HealthRanges,
@@ -28,6 +28,8 @@ __all__ = [
     "COST_CHOICES",
     "Cost",
     "CostDerivatives",
+    "GroundPenalty",
+    "GroundPenaltyPreference",
     "GroundPenetrationCost",
     "HealthRanges",
     "LOCOMOTION_ENVS",

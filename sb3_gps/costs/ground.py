@@ -5,9 +5,12 @@ it goes. Smoothing the contacts for trajectory optimization (``sb3_gps.envs.thes
 softer still, and an optimizer then learns to stamp its feet into the floor, because a deep, soft contact
 gives it a longer and smoother push: planned from reset seed 0, ``sb3_gps/ThesisWalker2d-v0``'s nominal gait
 sank 20.9 cm into the floor and the hopper's 10 cm (``benchmarks/results/planning/README.md``). Stiffer
-contacts cut that (3.7 cm at ``solref = (0.01, 1)``) but made the planned walker fall within 214 steps.
-:class:`GroundPenetrationCost` keeps the contacts soft and makes deep contacts cost: a squared hinge on the
-depth of every collision sphere below the floor.
+contacts with the stock, abrupt impedance cut that (3.7 cm at ``solref = (0.01, 1)``) but made the planned
+walker fall within 214 steps. :class:`GroundPenetrationCost` makes deep contacts cost: a squared hinge on the
+depth of every collision sphere below the floor. A model may declare one for its own contacts
+(:class:`GroundPenaltyPreference`), and its default cost then adds it: the thesis walkers, whose contacts
+are stiff but start smoothly, declare a penalty from 2 cm on, which keeps their fast default plan within
+2.3 cm.
 
 A capsule is a sphere swept along a segment, so its deepest point below a horizontal plane lies under one
 of the segment's two end spheres (or under both, when the capsule lies flat); the term penalizes each end
@@ -19,11 +22,38 @@ from __future__ import annotations
 import copy
 import threading
 from collections.abc import Sequence
-from typing import Any
+from dataclasses import dataclass
+from typing import Any, Protocol, runtime_checkable
 
 import numpy as np
 
 from sb3_gps.costs.base import Array, BaseCost, CostDerivatives, check_trajectory
+
+
+@dataclass(frozen=True)
+class GroundPenalty:
+    """The parameters of a :class:`GroundPenetrationCost` that a model declares for its own contacts.
+
+    :param weight: the per-sphere penalty at ``bound``.
+    :param allowance: depth (m) below which sinking costs nothing.
+    :param bound: depth (m) at which the penalty equals ``weight``.
+    """
+
+    weight: float
+    allowance: float
+    bound: float
+
+
+@runtime_checkable
+class GroundPenaltyPreference(Protocol):
+    """An env whose default cost penalizes sinking into its floor (e.g. ``sb3_gps/ThesisWalker2d-v0``,
+    :mod:`sb3_gps.envs.thesis_models`): :func:`~sb3_gps.costs.stock.default_cost` adds the
+    :class:`GroundPenetrationCost` it declares."""
+
+    @property
+    def ground_penalty(self) -> GroundPenalty | None:
+        """The penalty, or ``None`` for none."""
+        ...
 
 
 def _floor_height(model: Any) -> float:
@@ -152,6 +182,19 @@ class GroundPenetrationCost(BaseCost):
         finally:
             if isinstance(env, str):
                 made.close()
+
+    @classmethod
+    def declared_by(cls, env: Any) -> GroundPenetrationCost | None:
+        """The cost that a made env declares for its contacts (:class:`GroundPenaltyPreference`), or ``None``.
+
+        :param env: a made Gymnasium MuJoCo env (wrappers allowed).
+        :return: the declared cost, or ``None`` when the env declares none.
+        """
+        unwrapped = env.unwrapped
+        penalty = unwrapped.ground_penalty if isinstance(unwrapped, GroundPenaltyPreference) else None
+        if penalty is None:
+            return None
+        return cls(unwrapped.model, allowance=penalty.allowance, bound=penalty.bound, weight=penalty.weight)
 
     @property
     def nx(self) -> int:

@@ -40,8 +40,9 @@ from typing import TYPE_CHECKING, Any, NamedTuple
 import numpy as np
 
 from sb3_gps.costs.base import Array, BaseCost, CostDerivatives, check_trajectory
+from sb3_gps.costs.ground import GroundPenetrationCost
 from sb3_gps.costs.locomotion import HealthRanges, LocomotionCost, gym_health_ranges, qpos_tangent_indices
-from sb3_gps.costs.phased import PRANCING_WALKER_ID, prancing_walker_cost
+from sb3_gps.costs.phased import PRANCING_WALKER_ID, PhasedCost, prancing_walker_cost
 
 if TYPE_CHECKING:
     import gymnasium
@@ -98,7 +99,9 @@ def default_cost(
     one of the 11 stock v5 envs (the thesis models, for instance; an unsupported model raises its error), but
     :func:`~sb3_gps.costs.phased.prancing_walker_cost` for ``sb3_gps/ThesisWalker2dPrancing-v0``, and
     :class:`StockRewardCost` for Ant, HumanoidStandup, InvertedPendulum, InvertedDoublePendulum, Pusher and
-    Reacher.
+    Reacher. A locomotion cost gains the :class:`~sb3_gps.costs.ground.GroundPenetrationCost` that an env
+    declares for its contacts (:class:`~sb3_gps.costs.ground.GroundPenaltyPreference`; the thesis walkers do,
+    :mod:`sb3_gps.envs.thesis_models`).
 
     The stock costs are :class:`StockRewardCost`'s defaults except the pendulums'. InvertedPendulum's reward (an
     alive bonus) is flat wherever the pole is healthy, so that a short-horizon planner sees nothing of where the
@@ -148,9 +151,15 @@ def default_cost(
         if choice == "stock":
             return StockRewardCost(made, n_threads=n_threads, **_default_stock_settings(made))
         spec = made.unwrapped.spec
+        ground = GroundPenetrationCost.declared_by(made)
         if spec is not None and spec.id == PRANCING_WALKER_ID:
-            return prancing_walker_cost(made)
-        return LocomotionCost.for_env(made if spec is None else spec.id)
+            phased = prancing_walker_cost(made)
+            if ground is None:
+                return phased
+            # Inside each phase, so that the sum stays a PhasedCost whose MPC windows see the switch.
+            return PhasedCost(phased.before + ground, phased.after + ground, phased.switch_step)
+        motion = LocomotionCost.for_env(made if spec is None else spec.id)
+        return motion if ground is None else motion + ground
     finally:
         if isinstance(env, str):
             made.close()

@@ -20,7 +20,7 @@ import gymnasium as gym
 import numpy as np
 from stable_baselines3.common.logger import configure
 
-from sb3_gps.costs import LocomotionCost
+from sb3_gps.costs import default_cost
 from sb3_gps.costs.locomotion import gym_health_ranges
 from sb3_gps.demo.rendering import render_states_gif
 from sb3_gps.dynamics import MujocoDynamics
@@ -66,7 +66,7 @@ def _plot(path: Path, env_id: str, replay: EnvReplay, costs: np.ndarray, dt: flo
 def run_planning_demo(env_id: str, T: int, out: Path) -> dict[str, float]:
     """Plan, replay and log; returns the summary numbers.
 
-    :param env_id: a Gymnasium MuJoCo env id with a :meth:`LocomotionCost.for_env` default.
+    :param env_id: a Gymnasium MuJoCo env id with a default cost (:func:`~sb3_gps.costs.stock.default_cost`).
     :param T: horizon.
     :param out: output folder.
     """
@@ -75,7 +75,7 @@ def run_planning_demo(env_id: str, T: int, out: Path) -> dict[str, float]:
     sb3_logger = configure(str(out), ["csv", "tensorboard"])
     start = time.perf_counter()
     dyn = MujocoDynamics.from_env(env_id)
-    cost = LocomotionCost.for_env(env_id)
+    cost = default_cost(env_id)
     x0 = dyn.nominal_initial_state()
     planner = TrajectoryPlanner.for_env(env_id, dyn, cost)
     plan: PlannedTrajectory = planner.plan(x0, T, planner.default_initial_guess())

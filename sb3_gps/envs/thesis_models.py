@@ -10,18 +10,22 @@ dynamics to enable continuous trajectory optimization". The variants registered 
 * ``sb3_gps/ThesisSwimmer-v0``: 0.05 s (0.01 s physics x 5; stock 0.04 s); no ground contact to smooth.
 * ``sb3_gps/ThesisHopper-v0``: 0.02 s (0.002 s x 10; stock 0.008 s); contacts ``solref = (0.04, 1)``,
   ``solimp = (0.7, 0.9, 0.02, 0.5, 2)`` (stock ``(0.02, 1)``, ``(0.8, 0.8, 0.01, 0.5, 2)``).
-* ``sb3_gps/ThesisWalker2d-v0``: 0.01 s (0.002 s x 5; stock 0.008 s); the same contacts (stock
-  ``(0.02, 1)``, ``(0.9, 0.95, 0.001, 0.5, 2)``).
+* ``sb3_gps/ThesisWalker2d-v0`` (and ``sb3_gps/ThesisWalker2dPrancing-v0``): 0.01 s (0.002 s x 5; stock
+  0.008 s); contacts ``solref = (0.01, 1)``, ``solimp = (0, 0.95, 0.01, 0.5, 2)`` (stock ``(0.02, 1)``,
+  ``(0.9, 0.95, 0.001, 0.5, 2)``), and a default cost that penalizes sinking past 2 cm.
 
-The thesis gives no contact parameters; ours double the stock contact time constant (softer, slower
+The thesis gives no contact parameters. The hopper's double the stock contact time constant (softer, slower
 penetration recovery) and widen the impedance's transition zone, which is what smoothing means in MuJoCo's
 soft-contact model. The physics step stays at the stock 0.002 s (0.01 s for Swimmer) and ``frame_skip``
 makes the thesis' control step, so the integration is as stable as the stock envs'.
 
-These contacts let a trajectory optimizer stamp its feet deep into the floor: the walker's nominal gait
-planned by :meth:`~sb3_gps.trajopt.planner.TrajectoryPlanner.for_env` with the default cost sinks 20.9 cm, and
-the hopper's 10 cm. Adding :class:`~sb3_gps.costs.ground.GroundPenetrationCost` to the cost keeps a gait
-within 3 cm on the same contacts (``benchmarks/results/planning/README.md``).
+The hopper's contacts let a trajectory optimizer stamp its feet deep into the floor: its nominal gait planned
+by :meth:`~sb3_gps.trajopt.planner.TrajectoryPlanner.for_env` with the default cost sinks 10 cm, and the
+walker's sank 20.9 cm on the same contacts. The walker's contacts (since 2026-12-25) smooth the onset instead:
+the impedance grows from zero at first touch, so the contact force has no step, and a time constant of 0.01 s
+keeps the contacts stiff enough that, with its default cost's
+:class:`~sb3_gps.costs.ground.GroundPenetrationCost` (:data:`WALKER_GROUND_PENALTY`), its fast default plan
+stays within 2.3 cm of the floor (``benchmarks/results/planning/README.md``).
 
 Motor noise: every ``env.step`` adds Gaussian noise of standard deviation ``motor_noise * average_control``
 (per actuator, control units; the torque is ``gear * control``) to the commanded action, drawn from the
@@ -46,6 +50,8 @@ from gymnasium.envs.mujoco.hopper_v5 import HopperEnv
 from gymnasium.envs.mujoco.swimmer_v5 import SwimmerEnv
 from gymnasium.envs.mujoco.walker2d_v5 import Walker2dEnv
 from numpy.typing import NDArray
+
+from sb3_gps.costs.ground import GroundPenalty
 
 THESIS_HORIZON = 500
 """The thesis' trajectory length (episodes of the registered variants are truncated there)."""
@@ -85,7 +91,16 @@ class ContactSmoothing:
 
 
 SMOOTH_CONTACTS = ContactSmoothing(solref=(0.04, 1.0), solimp=(0.7, 0.9, 0.02, 0.5, 2.0))
-"""The smoothed contacts of the Hopper and Walker variants (module docstring)."""
+"""The smoothed contacts of the Hopper variant (module docstring)."""
+
+WALKER_CONTACTS = ContactSmoothing(solref=(0.01, 1.0), solimp=(0.0, 0.95, 0.01, 0.5, 2.0))
+"""The smoothed contacts of the Walker variants: the impedance rises smoothly from 0 at first touch to 0.95 at
+1 cm deep (stock: a step to 0.9), and the time constant is half the stock one, which keeps a fast planned gait
+within the issue's 3 cm of the floor (module docstring)."""
+
+WALKER_GROUND_PENALTY = GroundPenalty(weight=10.0, allowance=0.02, bound=0.03)
+"""The Walker variants' penalty on sinking past 2 cm (10 per end sphere at 3 cm), added to their default cost
+(:func:`~sb3_gps.costs.stock.default_cost`)."""
 
 
 class MotorNoise:
@@ -130,6 +145,9 @@ class _ThesisModel:
     """Physics steps per control step that make the thesis' time step."""
     thesis_contacts: ClassVar[ContactSmoothing | None]
     """The variant's smoothed contacts (``None``: a model without ground contact)."""
+    ground_penalty: ClassVar[GroundPenalty | None] = None
+    """The :class:`~sb3_gps.costs.ground.GroundPenetrationCost` that the variant's default cost adds for its
+    contacts (:class:`~sb3_gps.costs.ground.GroundPenaltyPreference`), or ``None``."""
     inward_control_differences: ClassVar[bool] = False
     """The finite difference of a control at its upper bound that the models' planner settings were tuned
     under (:class:`~sb3_gps.dynamics.base.ControlDifferencePreference`): the clamped one, a zero column of
@@ -184,8 +202,9 @@ class ThesisHopperEnv(_ThesisModel, HopperEnv):
 
 
 class ThesisWalker2dEnv(_ThesisModel, Walker2dEnv):
-    """Walker2d-v5 at the thesis' 0.01 s step (5 x 0.002 s), :data:`SMOOTH_CONTACTS`, noisy motors; parameters
-    of :class:`_ThesisModel` (module docstring)."""
+    """Walker2d-v5 at the thesis' 0.01 s step (5 x 0.002 s), :data:`WALKER_CONTACTS` with
+    :data:`WALKER_GROUND_PENALTY`, noisy motors; parameters of :class:`_ThesisModel` (module docstring)."""
 
     thesis_frame_skip = 5
-    thesis_contacts = SMOOTH_CONTACTS
+    thesis_contacts = WALKER_CONTACTS
+    ground_penalty = WALKER_GROUND_PENALTY

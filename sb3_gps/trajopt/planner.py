@@ -18,8 +18,8 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from sb3_gps.costs.base import Cost
-from sb3_gps.costs.locomotion import LocomotionCost
 from sb3_gps.costs.phased import WindowedCost
+from sb3_gps.costs.stock import default_cost
 from sb3_gps.dynamics.base import Array, Dynamics
 from sb3_gps.trajopt.controller import LinearGaussianController
 from sb3_gps.trajopt.ilqg import ILQG, ILQGResult, ILQGSettings
@@ -30,9 +30,10 @@ logger = logging.getLogger(__name__)
 
 THESIS_WALKER_SETTINGS: dict[str, Any] = {
     "mpc_horizon": 80,
-    "mpc_replan_every": 4,
+    "mpc_replan_every": 2,
     "mpc_iterations": 3,
     "mpc_warm_start_mu": 1e-3,
+    "refine_iterations": 5,
 }
 """:meth:`TrajectoryPlanner.for_env`'s settings for ``sb3_gps/ThesisWalker2d-v0`` (see there)."""
 
@@ -156,11 +157,14 @@ class TrajectoryPlanner:
           refinement iterations, and the first MPC window starts from a travelling wave (at rest, the
           gradient of forward velocity w.r.t. symmetric joint torques vanishes, so zeros are a poor start).
         * ``sb3_gps/ThesisWalker2d-v0`` (:data:`THESIS_WALKER_SETTINGS`): MPC replans its 80-step window
-          (0.8 s) every 4 steps with at most 3 iLQG iterations, each replanning from ``mu = 1e-3``, and acts
-          with the plan's feedback in between. Every-step replanning with up to 8 iterations took about 330
-          full-horizon linearizations' worth of time for a T = 500 plan; these settings take 70-90 and the
-          nominal walks at 2.19 m/s (cost ``v* = 2.3``), healthy for all 500 steps (reset seed 0,
-          ``benchmarks/bench_planning.py``).
+          (0.8 s) every 2 steps with at most 3 iLQG iterations, each replanning from ``mu = 1e-3``, and acts
+          with the plan's feedback in between, then refines with 5 full-horizon iterations. Every-step
+          replanning with up to 8 iterations took 500-700 full-horizon linearizations' worth of time for a
+          T = 500 plan; these settings take about 140 on one thread and,
+          on the walker's contacts and default cost (:mod:`sb3_gps.envs.thesis_models`), the nominal walks
+          at 2.11 m/s (cost ``v* = 2.3``), healthy for all 500 steps and within 2.3 cm of the floor (reset
+          seed 0, ``benchmarks/bench_planning.py``). Replanning every 4 steps took about 75 but fell within
+          109-124 steps on these contacts.
         * ``sb3_gps/ThesisHopper-v0``: the defaults, which plan a T = 500 condition healthy for all 500 steps at
           1.49 m/s but take about 640 full-horizon linearizations' worth of time. No faster setting we
           measured keeps it healthy: replanning every 2 or 4 steps (windows of 30-80 steps, 3-8 iterations,
@@ -169,11 +173,11 @@ class TrajectoryPlanner:
 
         :param env_id: the env id, e.g. ``"Hopper-v5"``.
         :param dynamics: the env's dynamics.
-        :param cost: the cost; ``LocomotionCost.for_env(env_id)`` if omitted.
+        :param cost: the cost; the env's default (:func:`~sb3_gps.costs.stock.default_cost`) if omitted.
         :param temperature: cost scale of the soft controller (see :class:`TrajectoryPlanner`).
         :param ilqg_settings: the iLQG constants of both stages (see :class:`TrajectoryPlanner`).
         """
-        cost = LocomotionCost.for_env(env_id) if cost is None else cost
+        cost = default_cost(env_id) if cost is None else cost
         settings = cls.env_settings(env_id)
         planner = cls(dynamics, cost, temperature=temperature, ilqg_settings=ilqg_settings, **settings)
         if "Swimmer" in env_id:  # the stock id and sb3_gps/ThesisSwimmer-v0
