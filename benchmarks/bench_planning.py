@@ -76,11 +76,17 @@ def bench_planning(env_id: str, T: int, start: str, seed: int, lin_reps: int, th
     cost: Any = LocomotionCost.for_env(env_id, **cost_overrides) if cost_overrides else default_cost(made)
     if cost_overrides and (declared := GroundPenetrationCost.declared_by(made)) is not None:
         cost = cost + declared  # the env's own penetration term stays unless --ground replaces it
-    # The motion term (a default cost may add the env's ground penalty to it) reports the velocity targets.
+
+    def motion_term(c: Any) -> Any:
+        """The locomotion (or phased) term that reports the targets: a default cost may add the env's ground
+        penalty to it, and to each phase of a phased one."""
+        parts = c.terms if isinstance(c, SumCost) else (c,)
+        return next(t for t in parts if isinstance(t, (LocomotionCost, PhasedCost)))
+
     terms = cost.terms if isinstance(cost, SumCost) else (cost,)
-    motion = next(t for t in terms if isinstance(t, (LocomotionCost, PhasedCost)))
+    motion = motion_term(cost)
     phased = motion if isinstance(motion, PhasedCost) else None
-    locomotion: Any = motion if phased is None else phased.before
+    locomotion: Any = motion if phased is None else motion_term(phased.before)
     if ground:
         # --ground replaces the env's declared penetration term.
         cost = SumCost([t for t in terms if not isinstance(t, GroundPenetrationCost)] or [motion])
@@ -161,15 +167,15 @@ def bench_planning(env_id: str, T: int, start: str, seed: int, lin_reps: int, th
                 "steps": [0, k],
                 "mean_velocity": float(np.mean(replay.x_velocity[:k])),
                 "mean_height": float(np.mean(height[:k])),
-                "target_velocity": float(phased.before.target_velocity),  # type: ignore[attr-defined]
-                "target_height": float(phased.before.target_height),  # type: ignore[attr-defined]
+                "target_velocity": float(motion_term(phased.before).target_velocity),
+                "target_height": float(motion_term(phased.before).target_height),
             },
             {
                 "steps": [k, T],
                 "mean_velocity": float(np.mean(replay.x_velocity[k:])),
                 "mean_height": float(np.mean(height[k:])),
-                "target_velocity": float(phased.after.target_velocity),  # type: ignore[attr-defined]
-                "target_height": float(phased.after.target_height),  # type: ignore[attr-defined]
+                "target_velocity": float(motion_term(phased.after).target_velocity),
+                "target_height": float(motion_term(phased.after).target_height),
             },
         ]
     dyn.close()
