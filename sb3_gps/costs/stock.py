@@ -151,18 +151,25 @@ def default_cost(
         if choice == "stock":
             return StockRewardCost(made, n_threads=n_threads, **_default_stock_settings(made))
         spec = made.unwrapped.spec
-        ground = GroundPenetrationCost.declared_by(made)
+        motion: BaseCost
         if spec is not None and spec.id == PRANCING_WALKER_ID:
-            phased = prancing_walker_cost(made)
-            if ground is None:
-                return phased
-            # Inside each phase, so that the sum stays a PhasedCost whose MPC windows see the switch.
-            return PhasedCost(phased.before + ground, phased.after + ground, phased.switch_step)
-        motion = LocomotionCost.for_env(made if spec is None else spec.id)
-        return motion if ground is None else motion + ground
+            motion = prancing_walker_cost(made)
+        else:
+            motion = LocomotionCost.for_env(made if spec is None else spec.id)
+        return _with_ground_penalty(motion, GroundPenetrationCost.declared_by(made))
     finally:
         if isinstance(env, str):
             made.close()
+
+
+def _with_ground_penalty(cost: BaseCost, ground: GroundPenetrationCost | None) -> BaseCost:
+    """``cost`` plus an env's declared ground penalty; inside each phase of a :class:`PhasedCost`, so that the sum
+    stays phased and every MPC window sees the switch."""
+    if ground is None:
+        return cost
+    if isinstance(cost, PhasedCost):
+        return PhasedCost(cost.before + ground, cost.after + ground, cost.switch_step)
+    return cost + ground
 
 
 PENDULUM_CONTROL_REGULARIZATION = 0.1
