@@ -15,10 +15,12 @@ Two feedback laws are compared: q's own ``K`` (the box-QP gains of the final sof
 for controls that the Newton step would push past a bound) and the *free-set* gains, an LQR recursion at
 the nominal in which only controls that sit at a bound with the gradient pointing outward are clamped
 (:func:`~sb3_gps.trajopt.backward_pass.backward_pass` with ``feedforward=False``). ``--tracking`` adds
-TVLQR tracking gains (:func:`tracking_gains`): the same free-set recursion on a diagonal cost of every state
-deviation, the classic way to hold a nominal trajectory; ``--tracking-groups`` weights a planar model's
-coordinate groups separately (:func:`tracking_weights`), the forward position included, so that a lagging
-sample is pulled back into step with the nominal's foot contacts.
+TVLQR tracking gains (:class:`~sb3_gps.trajopt.tracking.PlanarTrackingFeedback`): the same free-set recursion
+on a diagonal cost of every state deviation, the classic way to hold a nominal trajectory; ``--tracking-groups``
+weights a planar model's coordinate groups separately, the forward position included, so that a lagging
+sample is pulled back into step with the nominal's foot contacts. A model that declares its guiding feedback
+(:class:`~sb3_gps.trajopt.tracking.GuidingPreference`, the thesis walkers) adds it as the law ``declared``,
+the gains the GPS classes sample with there; ``--action-std`` then should be its declared action std too.
 
 On the thesis models (``sb3_gps/ThesisHopper-v0``, ``sb3_gps/ThesisWalker2d-v0``) the samples also carry
 the env's motor noise (``MujocoDynamics.draw_motor_noise``, as the GPS classes' sample rollouts; off with
@@ -55,6 +57,7 @@ def main() -> None:
     from sb3_gps.trajopt import ILQG, backward_pass
     from sb3_gps.trajopt.controller import LinearGaussianController
     from sb3_gps.trajopt.planner import TrajectoryPlanner
+    from sb3_gps.trajopt.tracking import PlanarTrackingFeedback, declared_guiding
 
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--env", default="Hopper-v5")
@@ -211,17 +214,18 @@ def main() -> None:
         ("box_qp", args.gain_scale * q.K),
         ("free_set", args.gain_scale * K_free),
     ]
-    for w_pos, w_vel, r in args.tracking:
-        weights = np.r_[np.full(dyn.ndx - dyn.nv, w_pos), np.full(dyn.nv, w_vel)]
-        weights[0] = 0.0  # the forward position, which the gait is meant to change
-        feedback_laws.append((f"tracking_{w_pos:g}_{w_vel:g}_{r:g}", tracking_gains(A, B, q.U_ref, dyn, weights, r)))
+
+    def tracking_gains(law: PlanarTrackingFeedback) -> np.ndarray:
+        return law.gains(A, B, q.U_ref, dyn.nq, dyn.nv, dyn.control_bounds)
+
+    for w_pos, w_vel, r in args.tracking:  # every coordinate alike but the forward position, which the gait changes
+        law = PlanarTrackingFeedback(0.0, w_pos, w_pos, w_vel, w_vel, w_vel, r)
+        feedback_laws.append((f"tracking_{w_pos:g}_{w_vel:g}_{r:g}", tracking_gains(law)))
     for *groups, r in args.tracking_groups:
-        feedback_laws.append(
-            (
-                "tracking_" + "_".join(f"{w:g}" for w in (*groups, r)),
-                tracking_gains(A, B, q.U_ref, dyn, tracking_weights(dyn, *groups), r),
-            )
-        )
+        law = PlanarTrackingFeedback(*groups, control=r)
+        feedback_laws.append(("tracking_" + "_".join(f"{w:g}" for w in (*groups, r)), tracking_gains(law)))
+    if (declared := declared_guiding(env).feedback) is not None:  # what the GPS classes use on this model
+        feedback_laws.append(("declared", tracking_gains(declared)))
 
     rng = np.random.default_rng(0)
     noise = rng.standard_normal((args.samples, T, dyn.nu))
@@ -229,10 +233,17 @@ def main() -> None:
     if motor is not None:
         motor = args.motor_scale * motor
 
-    def cost_stats(X: np.ndarray, U: np.ndarray) -> dict[str, float]:
+    def cost_stats(X: np.ndarray, U: np.ndarray, healthy: np.ndarray) -> dict[str, float]:
         totals = np.sum(cost.value(X, U), axis=-1)
         mean, std = float(np.mean(totals)), float(np.std(totals))
-        return {"cost_mean": mean, "cost_minus_2sd": mean - 2 * std, "cost_plus_2sd": mean + 2 * std}
+        # A fall's health barrier dwarfs a gait's cost, so the healthy samples' own mean is shown beside.
+        kept = float(np.mean(totals[healthy])) if np.any(healthy) else float("nan")
+        return {
+            "cost_mean": mean,
+            "cost_minus_2sd": mean - 2 * std,
+            "cost_plus_2sd": mean + 2 * std,
+            "healthy_cost_mean": kept,
+        }
 
     starts = np.stack([dyn.initial_state(seed=1000 + i) for i in range(args.starts)])
     nominal = healthy_steps(q.X_ref)
@@ -263,7 +274,7 @@ def main() -> None:
             result[f"{name}_noise_{s}"] = {
                 "healthy_all": float(np.mean(h >= T)),
                 "median_steps": float(np.median(h)),
-                **cost_stats(X, U),
+                **cost_stats(X, U, h >= T),
             }
         c = LinearGaussianController(q.X_ref, q.U_ref, K, q.k, None, dyn.state_diff, dyn.control_bounds)
         X, _ = dyn.rollout_feedback(starts.copy(), c)
@@ -280,6 +291,7 @@ def main() -> None:
         if isinstance(value, dict) and "healthy_all" in value:
             band = (
                 f", cost {value['cost_mean']:.1f} [{value['cost_minus_2sd']:.1f}, {value['cost_plus_2sd']:.1f}]"
+                f", healthy samples' {value['healthy_cost_mean']:.1f}"
                 if "cost_mean" in value
                 else ""
             )
@@ -289,67 +301,6 @@ def main() -> None:
             )
         else:
             print(f"{key:28s} {value}")
-
-
-def tracking_weights(
-    dyn: Any, w_x: float, w_root: float, w_joint: float, w_vx: float, w_vroot: float, w_vjoint: float
-) -> np.ndarray:
-    """The diagonal of a tracking cost on a planar model's tangent state, by group of coordinates.
-
-    The planar hopper and walker have ``qpos = (x, z, pitch, joints...)`` and ``qvel`` alike. Weighting the
-    forward position keeps a time-indexed law in step with its nominal: a sample that lags behind it meets its
-    foot contacts late, which the law's time index cannot know.
-
-    :param dyn: the dynamics (its ``nq``, ``nv``, ``ndx``).
-    :param w_x: the forward position's weight.
-    :param w_root: the root height's and pitch's.
-    :param w_joint: the joint angles'.
-    :param w_vx: the forward velocity's.
-    :param w_vroot: the root's vertical and pitch velocities'.
-    :param w_vjoint: the joint velocities'.
-    :return: the weights ``[ndx]``.
-    :raises ValueError: for a model that is not planar (a free joint, or fewer than 3 root coordinates).
-    """
-    if dyn.nq != dyn.nv or dyn.nq < 3:
-        raise ValueError(f"tracking groups need a planar model (nq == nv >= 3), got nq={dyn.nq}, nv={dyn.nv}")
-    joints = dyn.nq - 3
-    return np.r_[w_x, w_root, w_root, np.full(joints, w_joint), w_vx, w_vroot, w_vroot, np.full(joints, w_vjoint)]
-
-
-def tracking_gains(A: np.ndarray, B: np.ndarray, U: np.ndarray, dyn: Any, weights: np.ndarray, r: float) -> np.ndarray:
-    """TVLQR gains that hold the nominal: the free-set LQR of a diagonal tracking cost on the linearization.
-
-    The locomotion cost is flat in most of the state inside the health ranges (only velocity, height and pitch
-    are penalized), so the LQR of its local expansion has no reason to correct a leg's phase or a joint's drift
-    until it shows in those terms; the tracking cost penalizes the tangent coordinates directly.
-
-    :param A: state Jacobians ``[T, ndx, ndx]`` along the nominal.
-    :param B: control Jacobians ``[T, ndx, nu]``.
-    :param U: the nominal's controls ``[T, nu]`` (for the free set at the control bounds).
-    :param dyn: the dynamics (its ``ndx``, ``nu`` and ``control_bounds``).
-    :param weights: the tracking cost's diagonal ``[ndx]`` (:func:`tracking_weights`).
-    :param r: weight of the control deviations.
-    :return: the gains ``[T, nu, ndx]``.
-    """
-    from sb3_gps.trajopt import backward_pass
-
-    T, ndx, nu = U.shape[0], dyn.ndx, dyn.nu
-    Q = np.diag(np.asarray(weights, dtype=np.float64))
-    held = backward_pass(
-        A,
-        B,
-        np.zeros((T + 1, ndx)),
-        np.zeros((T, nu)),
-        np.broadcast_to(Q, (T + 1, ndx, ndx)).copy(),
-        np.broadcast_to(r * np.eye(nu), (T, nu, nu)).copy(),
-        np.zeros((T, nu, ndx)),
-        bounds=dyn.control_bounds,
-        U=U,
-        feedforward=False,
-    )
-    if held is None:
-        raise RuntimeError("the tracking LQR's Q_uu is not positive definite")
-    return held.K
 
 
 if __name__ == "__main__":

@@ -80,3 +80,17 @@ def test_a_v010_model_continues_as_before_and_resaves_in_the_current_layout(name
     assert old.iteration == int(continued[f"{name}_iteration"]) == 2
     assert old.num_timesteps == int(continued[f"{name}_num_timesteps"])
     # The continued parameters and controllers against the fixture's: module docstring.
+
+
+@pytest.mark.parametrize("name", sorted(CLASSES))
+def test_a_policy_only_save_is_small_and_predicts_as_the_model(name, tmp_path):
+    ref = np.load(FIXTURES / "reference_v010.npz")
+    model = CLASSES[name].load(FIXTURES / f"{name}_v010", env=gym.make("Hopper-v5"))
+    model.save(tmp_path / "full")
+    model.save(tmp_path / "policy", training_state=False)
+    full, small = (tmp_path / "full.zip").stat().st_size, (tmp_path / "policy.zip").stat().st_size
+    assert small < full
+    loaded = CLASSES[name].load(tmp_path / "policy")
+    _assert_predictions(loaded, ref, name)
+    assert not loaded.initialized and "c0_controller_X_ref" not in loaded.gps_state  # a fresh start
+    assert model.initialized  # saving the policy alone leaves the model's own state alone

@@ -64,8 +64,10 @@ def test_motor_noise_is_added_to_the_commanded_action(env_id):
         o_quiet = quiet.step(a + eps)[0]  # the same action plus that noise, on the noise-free model
         np.testing.assert_array_equal(o_noisy, o_quiet)
     assert np.all(quiet.last_motor_noise == 0.0)
-    # Default scale: 10 % of the average control, half the range (+-1) by default.
-    np.testing.assert_allclose(noisy.motor.std, 0.1 * 0.5)
+    # Default scale: 10 % of the average control: the model's gait average where it declares one, else half
+    # the range (+-1).
+    declared = type(noisy).gait_average_control
+    np.testing.assert_allclose(noisy.motor.std, 0.1 * (0.5 if declared is None else np.asarray(declared)))
 
 
 def test_motor_noise_scale_and_seeding():

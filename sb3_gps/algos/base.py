@@ -52,8 +52,14 @@ from sb3_gps.trajopt.controller import LinearGaussianController
 from sb3_gps.trajopt.ilqg import ILQG, ILQGSettings
 from sb3_gps.trajopt.plan_cache import PlanCache, PlanKey, array_digest, canonical_json, cost_fingerprint
 from sb3_gps.trajopt.planner import TrajectoryPlanner
+from sb3_gps.trajopt.tracking import PlanarTrackingFeedback, declared_guiding
 
 logger = logging.getLogger(__name__)
+
+DEFAULT_ACTION_STD = 0.1
+"""``initial_action_std`` where neither the caller nor the env chooses one (a fraction of half the range)."""
+GUIDING_FEEDBACK_CHOICES = ("auto", "soft")
+"""The names ``guiding_feedback`` accepts besides a :class:`~sb3_gps.trajopt.tracking.PlanarTrackingFeedback`."""
 
 SelfGPS = TypeVar("SelfGPS", bound="GuidedPolicySearch")
 
@@ -111,7 +117,14 @@ class GuidedPolicySearch(BaseAlgorithm):
         from ``initial_action_std`` (:mod:`sb3_gps.algos.temperature`).
     :param initial_action_std: with ``temperature=None``, the temperature is chosen so that the first
         condition's initial distribution has this median action standard deviation, as a fraction of half
-        the control range (default 0.1).
+        the control range; ``None`` (default): the env's declared one
+        (:class:`~sb3_gps.trajopt.tracking.GuidingPreference`; 0.02 on the thesis walkers), else 0.1.
+    :param guiding_feedback: the gains of the initial distributions: a
+        :class:`~sb3_gps.trajopt.tracking.PlanarTrackingFeedback` (TVLQR gains that hold each nominal, on its
+        linearization, in place of the soft-optimal ones; the covariance is kept), ``"soft"`` (the soft-optimal
+        gains of the planned distribution), or ``"auto"`` (default): the env's declared feedback
+        (:class:`~sb3_gps.trajopt.tracking.GuidingPreference`; the thesis walkers declare tracking gains),
+        else ``"soft"``.
     :param initial_refine_iterations: soft iLQG iterations from each demonstration (default 20).
     :param ilqg_settings: the iLQG constants of every trajectory optimization of the run (MPC planning,
         full-horizon refinement, the per-iteration trajectory updates); ``None`` means ``ILQGSettings()``.
@@ -154,7 +167,8 @@ class GuidedPolicySearch(BaseAlgorithm):
         cost: Cost | str | None = None,
         demonstrations: Sequence[Demonstration] | None = None,
         temperature: float | None = None,
-        initial_action_std: float = 0.1,
+        initial_action_std: float | None = None,
+        guiding_feedback: PlanarTrackingFeedback | str = "auto",
         initial_refine_iterations: int = 20,
         ilqg_settings: ILQGSettings | None = None,
         policy_fit_iterations: int = 100,
@@ -177,10 +191,19 @@ class GuidedPolicySearch(BaseAlgorithm):
             raise TypeError(f"cost must follow the Cost protocol, got {type(cost).__name__}")
         if temperature is not None and not (temperature > 0.0 and np.isfinite(temperature)):
             raise ValueError(f"temperature must be positive and finite, got {temperature}")
-        if not 0.0 < initial_action_std:
+        if initial_action_std is not None and not 0.0 < initial_action_std:
             raise ValueError(f"initial_action_std must be positive, got {initial_action_std}")
+        if not isinstance(guiding_feedback, (str, PlanarTrackingFeedback)) or (
+            isinstance(guiding_feedback, str) and guiding_feedback not in GUIDING_FEEDBACK_CHOICES
+        ):
+            raise ValueError(
+                f"guiding_feedback must be a PlanarTrackingFeedback or one of {GUIDING_FEEDBACK_CHOICES}, "
+                f"got {guiding_feedback!r}"
+            )
         if env is not None and not hasattr(env, "num_envs"):
             env = _mujoco_env(env)  # type: ignore[arg-type]
+        # What the env declares for its guiding distributions fills the settings left to it ("auto", None).
+        declared = declared_guiding(getattr(env, "envs", [env])[0])
         # float64 unless the caller says otherwise: L-BFGS' line searches need it, and passing only net_arch
         # must not silently switch the policy to float32.
         kwargs = {"dtype": th.float64, **(policy_kwargs or {})}
@@ -202,7 +225,15 @@ class GuidedPolicySearch(BaseAlgorithm):
         self.cost: Cost | str | None = cost
         self.auto_temperature = temperature is None
         self.temperature = 1.0 if temperature is None else float(temperature)
+        if initial_action_std is None:
+            initial_action_std = DEFAULT_ACTION_STD if declared.action_std is None else declared.action_std
         self.initial_action_std = float(initial_action_std)
+        #: The gains that replace the soft-optimal ones of the initial distributions, or ``None`` for none.
+        self.guiding_feedback: PlanarTrackingFeedback | None
+        if isinstance(guiding_feedback, PlanarTrackingFeedback):
+            self.guiding_feedback = guiding_feedback
+        else:
+            self.guiding_feedback = declared.feedback if guiding_feedback == "auto" else None
         self.initial_refine_iterations = int(initial_refine_iterations)
         self.ilqg_settings = ILQGSettings() if ilqg_settings is None else ilqg_settings
         self.policy_fit_iterations = int(policy_fit_iterations)
@@ -389,6 +420,19 @@ class GuidedPolicySearch(BaseAlgorithm):
         X, U = self._dyn().rollout_feedback(c.X_ref[0], c)  # no noise: the controller's (clipped) mean
         return c.recentered(X, U)
 
+    def _with_guiding_feedback(self, c: LinearGaussianController) -> LinearGaussianController:
+        """``c`` with :attr:`guiding_feedback`'s gains along its reference (one linearization), or ``c``.
+
+        The covariance is kept, so the samples' spread is the temperature's; only how they are pulled back to
+        the nominal changes. With ``k = 0`` (a recentred ``c``) the noise-free mean is still the reference."""
+        if self.guiding_feedback is None:
+            return c
+        dyn = self._dyn()
+        eps, centered = self.ilqg_settings.fd_eps, self.ilqg_settings.fd_centered
+        A, B = dyn.linearize(c.X_ref, c.U_ref, eps=eps, centered=centered)
+        K = self.guiding_feedback.gains(A, B, c.U_ref, dyn.nq, dyn.nv, dyn.control_bounds)
+        return LinearGaussianController(c.X_ref, c.U_ref, K, c.k, c.chol, c.state_diff, c.control_bounds)
+
     # ------------------------------------------------------------------ what the trajectory steps optimize
     def _scaled_cost(self, factor: float = 1.0) -> Cost:
         """``factor * cost / temperature`` (ScaledCost: the Cost protocol promises no arithmetic)."""
@@ -541,7 +585,7 @@ class GuidedPolicySearch(BaseAlgorithm):
         controllers = self._initial_controllers()
         if self.auto_temperature:
             controllers = self._calibrate_temperature(controllers)
-        self.controllers = [self._recenter(c) for c in controllers]
+        self.controllers = [self._with_guiding_feedback(self._recenter(c)) for c in controllers]
         self.logger.record("time/initial_trajectories_s", time.perf_counter() - t0)
         self.logger.record("gps/temperature", self.temperature)
         self.logger.record("gps/initial_trajectory_cost", float(np.mean(self.nominal_trajectory_costs())))
@@ -657,15 +701,19 @@ class GuidedPolicySearch(BaseAlgorithm):
         """The policy and the run's arrays, both as state dicts (loaded with ``weights_only=True``)."""
         return ["policy", "gps_state"], []
 
-    def save(self, path: Any, exclude: Any = None, include: Any = None) -> None:
+    def save(self, path: Any, exclude: Any = None, include: Any = None, *, training_state: bool = True) -> None:
         """Save everything needed to continue learning: policy, trajectory distributions, duals, samples.
 
         :param path: file path (``.zip`` appended if missing) or file-like object.
         :param exclude: extra attribute names not to save.
         :param include: attribute names to save although excluded by default.
+        :param training_state: also save the run's state (:attr:`gps_state`: distributions, samples, duals;
+            default). ``False`` saves the policy and the settings only, a file of kilobytes instead of
+            megabytes: the loaded model predicts as the saved one, and its next ``learn`` starts the GPS
+            iterations afresh from that policy (it plans its distributions again).
         """
         self.gps_state.clear()
-        if self.initialized:
+        if self.initialized and training_state:
             self._save_state()
         super().save(path, exclude=exclude, include=include)
 

@@ -71,7 +71,8 @@ class ConstrainedGPS(DistributionMatchingGPS):
     :param covariance_inner_iterations: ``K``/``A`` iterations per step (default 5, as the thesis).
     :param initial_action_std: with ``temperature=None``, the temperature is chosen so that the first
         condition's initial distribution has this median action standard deviation, as a fraction of half
-        the control range (default 0.1).
+        the control range; ``None`` (default): the env's declared one, else 0.1
+        (:class:`~sb3_gps.algos.base.GuidedPolicySearch`).
     :param temperature: cost scale (``cost / temperature``); ``None`` chooses it as above.
     :param train_on_policy_states: also fit the policy at the states of its own latest rollouts, while they
         stay inside q_i's state marginal, to q_i's feedback law there (default ``True``; see the module
@@ -102,7 +103,7 @@ class ConstrainedGPS(DistributionMatchingGPS):
         policy_samples: int = 4,
         covariance_sweeps: int = 2,
         covariance_inner_iterations: int = 5,
-        initial_action_std: float = 0.1,
+        initial_action_std: float | None = None,
         temperature: float | None = None,
         train_on_policy_states: bool = True,
         clip_targets: bool = False,

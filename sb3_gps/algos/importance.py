@@ -220,8 +220,8 @@ class ISGPS(GuidedPolicySearch):
         means ``"guiding"`` if ``guided`` else ``"none"``.
     :param is_iterations: L-BFGS iterations per objective optimization (default 100).
     :param initial_action_std: with ``temperature=None``, the temperature is chosen so that the first guiding
-        distribution has this median action standard deviation, as a fraction of half the control range
-        (default 0.1).
+        distribution has this median action standard deviation, as a fraction of half the control range;
+        ``None`` (default): the env's declared one, else 0.1 (:class:`~sb3_gps.algos.base.GuidedPolicySearch`).
     :param temperature: the guiding distributions' cost scale (``cost / temperature``); ``None`` chooses it
         as above.
     :param kwargs: the shared settings of :class:`~sb3_gps.algos.base.GuidedPolicySearch` (``n_conditions``,
@@ -251,7 +251,7 @@ class ISGPS(GuidedPolicySearch):
         restart_distribution: bool = False,
         pretraining: Literal["guiding", "example", "none"] | None = None,
         is_iterations: int = 100,
-        initial_action_std: float = 0.1,
+        initial_action_std: float | None = None,
         temperature: float | None = None,
         **kwargs: Any,
     ) -> None:

@@ -19,7 +19,7 @@ from typing import Any
 import numpy as np
 from stable_baselines3.common.type_aliases import GymEnv
 
-from sb3_gps.algos.base import GuidedPolicySearch
+from sb3_gps.algos.base import DEFAULT_ACTION_STD, GuidedPolicySearch
 from sb3_gps.dynamics.base import Array
 from sb3_gps.evaluation import mean_forward_velocity
 from sb3_gps.policies.gaussian_mlp import GaussianMlpPolicy
@@ -57,7 +57,8 @@ class PolicySamplingSearch(GuidedPolicySearch):
     :param env: a Gymnasium MuJoCo env or id (``None`` only when ``load`` builds the model).
     :param n_rollouts: stochastic policy rollouts per condition and iteration.
     :param kwargs: the shared settings of :class:`~sb3_gps.algos.base.GuidedPolicySearch`; its
-        ``initial_action_std`` sets the initial policy noise here (fraction of half the control range).
+        ``initial_action_std`` sets the initial policy noise here (fraction of half the control range; ``None``
+        means 0.1: an env's declared action std is its guiding distributions', which these baselines lack).
     :raises ValueError: for ``n_rollouts < 2``.
     """
 
@@ -69,6 +70,8 @@ class PolicySamplingSearch(GuidedPolicySearch):
         self.n_rollouts = int(n_rollouts)
         self.started = False
         self.dropped_samples = 0
+        if kwargs.get("initial_action_std") is None:
+            kwargs["initial_action_std"] = DEFAULT_ACTION_STD
         super().__init__(policy, env, **kwargs)
 
     @property

@@ -74,7 +74,8 @@ class VariationalGPS(DistributionMatchingGPS):
         linearizes the policy at the mean).
     :param initial_action_std: with ``temperature=None``, the temperature is chosen so that the first
         condition's initial distribution has this median action standard deviation, as a fraction of half
-        the control range (default 0.1).
+        the control range; ``None`` (default): the env's declared one, else 0.1
+        (:class:`~sb3_gps.algos.base.GuidedPolicySearch`).
     :param temperature: cost scale (``alpha_k * cost / temperature`` is the E-step's ``alpha_k l``);
         ``None`` chooses it as above.
     :param train_on_policy_states: also fit the policy at the states of its own latest rollouts, while they
@@ -103,7 +104,7 @@ class VariationalGPS(DistributionMatchingGPS):
         n_training_states: int = 5,
         trajopt_iterations: int = 3,
         policy_samples: int = 4,
-        initial_action_std: float = 0.1,
+        initial_action_std: float | None = None,
         temperature: float | None = None,
         train_on_policy_states: bool = True,
         clip_targets: bool = False,

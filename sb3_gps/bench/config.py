@@ -197,7 +197,8 @@ class GPSSettings:
     :param hidden: hidden layer sizes of the policy.
     :param policy_fit_iterations: L-BFGS iterations per policy fit.
     :param initial_action_std: sets the temperature (see :class:`~sb3_gps.algos.base.GuidedPolicySearch`),
-        and the initial policy noise of the baselines without trajectory distributions.
+        and the initial policy noise of the baselines without trajectory distributions; ``None`` (default):
+        the classes' own default (the env's declared guiding action std, else 0.1).
     :param mpc: MPCGuidedGPS' own settings (``mpcgps`` runs only).
     """
 
@@ -209,7 +210,7 @@ class GPSSettings:
     cost_weighted_rollouts: int = 1000
     hidden: tuple[int, ...] = (50,)
     policy_fit_iterations: int = 100
-    initial_action_std: float = 0.1
+    initial_action_std: float | None = None
     mpc: MPCSettings = field(default_factory=MPCSettings)
 
 

@@ -355,8 +355,9 @@ def execute_run(spec: RunSpec, callbacks: Sequence[BaseCallback] = ()) -> dict[s
     """Run one benchmark run to its budget, evaluate it and write its result (or return the existing one).
 
     Writes under :attr:`RunSpec.run_dir`: ``tb/`` (TensorBoard: the evaluation curves, see
-    :mod:`sb3_gps.bench.callbacks`, and the algorithm's own logs), ``model.zip`` (the kept policy; and
-    ``vecnormalize.pkl`` for normalized SB3 baselines), in suites with the thesis' measure
+    :mod:`sb3_gps.bench.callbacks`, and the algorithm's own logs), ``model.zip`` (the kept policy: with the thesis' measure
+    the policy and settings only, ``save(training_state=False)``; and ``vecnormalize.pkl`` for normalized SB3
+    baselines), in suites with the thesis' measure
     :data:`EPISODE_FILE`, and, last and atomically, ``result.json``: the model's constructor settings under
     ``hyperparameters`` (:func:`~sb3_gps.bench.hyperparameters.constructor_settings`), the training start
     (``training_start``: ``qpos``, ``qvel``, :func:`training_start`), a GPS run's ``conditions`` (``qpos``,
@@ -467,7 +468,10 @@ def execute_run(spec: RunSpec, callbacks: Sequence[BaseCallback] = ()) -> dict[s
                 extra["training_start_last"] = summarize(tuple(episode_result(e) for e in last)).to_dict()
             keep.restore_best()
         final = cb.evaluate_now(None)
-        model.save(run_dir / MODEL_FILE)
+        if thesis:  # the policy only: a thesis run is not resumed, and its stored samples are megabytes
+            model.save(run_dir / MODEL_FILE, training_state=False)  # type: ignore[call-arg]
+        else:
+            model.save(run_dir / MODEL_FILE)
         venv = model.get_env()
         if venv is not None and hasattr(venv, "obs_rms"):
             venv.save(str(run_dir / "vecnormalize.pkl"))  # type: ignore[attr-defined]

@@ -29,9 +29,12 @@ stays within 2.3 cm of the floor (``benchmarks/results/planning/README.md``).
 
 Motor noise: every ``env.step`` adds Gaussian noise of standard deviation ``motor_noise * average_control``
 (per actuator, control units; the torque is ``gear * control``) to the commanded action, drawn from the
-env's generator (seeded by ``reset(seed=...)``). The thesis does not give the average torque of its gaits;
-``average_control`` defaults to half the control range, which with ``motor_noise = 0.1`` is noise of 5 % of
-the range; pass the average ``|u|`` of a planned gait to match the thesis' definition. The noise acts in
+env's generator (seeded by ``reset(seed=...)``). The thesis does not give the average torque of its gaits.
+``average_control`` defaults to a variant's :attr:`~_ThesisModel.gait_average_control`, the per-actuator
+average ``|u|`` of its default planned gait, so that ``motor_noise = 0.1`` is the thesis' "10 % of the
+average torque on each joint": on the walkers (:data:`WALKER_GAIT_AVERAGE_CONTROL`) a std of 0.013-0.022.
+Where a variant declares none (swimmer, hopper) it is half the control range, noise of 5 % of the range (on
+the swimmer, whose gait averages ``|u|`` 0.6-0.9, that is below the thesis' 10 %). The noise acts in
 ``env.step`` and in the GPS classes' sample rollouts: :class:`~sb3_gps.dynamics.mujoco.MujocoDynamics`
 reads :attr:`motor_noise_std` and adds noise drawn from the run's generator to the sample rollouts (the
 rollouts counted as env steps) only; finite differences, line searches, MPC and planning see the noise-free
@@ -52,6 +55,7 @@ from gymnasium.envs.mujoco.walker2d_v5 import Walker2dEnv
 from numpy.typing import NDArray
 
 from sb3_gps.costs.ground import GroundPenalty
+from sb3_gps.trajopt.tracking import GuidingDefaults, PlanarTrackingFeedback
 
 THESIS_HORIZON = 500
 """The thesis' trajectory length (episodes of the registered variants are truncated there)."""
@@ -102,6 +106,24 @@ WALKER_GROUND_PENALTY = GroundPenalty(weight=10.0, allowance=0.02, bound=0.03)
 """The Walker variants' penalty on sinking past 2 cm (10 per end sphere at 3 cm), added to their default cost
 (:func:`~sb3_gps.costs.stock.default_cost`)."""
 
+WALKER_GAIT_AVERAGE_CONTROL = (0.140, 0.141, 0.217, 0.128, 0.152, 0.156)
+"""The walkers' average ``|u|`` per actuator (thigh, leg, foot; right then left): the smaller of the default
+walking plan's (0.141, 0.158, 0.225, 0.134, 0.167, 0.191) and the prancing plan's (0.140, 0.141, 0.217, 0.128,
+0.152, 0.156) on each, so that the default motor noise is at most the thesis' 10 % on both gaits
+(``benchmarks/results/planning/walker_contacts/``). Before 2026-12-25 the default was 0.5 (half the range),
+noise 2.2-3.9 times the thesis' on these gaits."""
+
+WALKER_GUIDING = GuidingDefaults(
+    feedback=PlanarTrackingFeedback(
+        forward=3.0, root=3.0, joints=1.0, forward_velocity=1.0, root_velocity=0.3, joint_velocity=0.1, control=3.0
+    ),
+    action_std=0.02,
+)
+"""The walkers' guiding distributions: TVLQR tracking gains in place of the soft-optimal ones, at a median
+action std of 0.02 of half the range. Under the thesis' motor noise, 90 % of 80 such samples of the default
+plan stay healthy for 500 steps; with the soft-optimal gains at the GPS classes' usual 0.1, none do
+(``benchmarks/results/planning/README.md``, "Guiding distributions at the thesis' motor noise")."""
+
 
 class MotorNoise:
     """Gaussian noise on the commanded action of every ``env.step`` (module docstring).
@@ -133,8 +155,8 @@ class _ThesisModel:
     ``do_simulation`` wrap the stock ones): the thesis' step, smoothed contacts, noisy motors.
 
     :param motor_noise: noise std as a fraction of ``average_control`` (default 0.1).
-    :param average_control: average ``|u|`` per actuator (control units); ``None`` means half the control
-        range.
+    :param average_control: average ``|u|`` per actuator (control units); ``None`` means the variant's
+        :attr:`gait_average_control`, or half the control range where it declares none.
     :param smooth_contacts: set the variant's :attr:`thesis_contacts` (default ``True``; ``False`` keeps the
         stock contacts).
     :param frame_skip: physics steps per control step; ``None`` means the variant's :attr:`thesis_frame_skip`.
@@ -148,6 +170,12 @@ class _ThesisModel:
     ground_penalty: ClassVar[GroundPenalty | None] = None
     """The :class:`~sb3_gps.costs.ground.GroundPenetrationCost` that the variant's default cost adds for its
     contacts (:class:`~sb3_gps.costs.ground.GroundPenaltyPreference`), or ``None``."""
+    gait_average_control: ClassVar[tuple[float, ...] | None] = None
+    """The average ``|u|`` per actuator of the variant's default gait, which scales its default motor noise
+    (``None``: half the control range)."""
+    guiding_defaults: ClassVar[GuidingDefaults | None] = None
+    """The guiding distributions that suit the variant (:class:`~sb3_gps.trajopt.tracking.GuidingPreference`),
+    or ``None``."""
     inward_control_differences: ClassVar[bool] = False
     """The finite difference of a control at its upper bound that the models' planner settings were tuned
     under (:class:`~sb3_gps.dynamics.base.ControlDifferencePreference`): the clamped one, a zero column of
@@ -168,6 +196,8 @@ class _ThesisModel:
         if smooth_contacts and self.thesis_contacts is not None:
             self.thesis_contacts.apply(self.model)
         nu = int(self.model.nu)
+        if average_control is None and self.gait_average_control is not None:
+            average_control = self.gait_average_control
         if average_control is None:
             lo, hi = self.model.actuator_ctrlrange[:, 0], self.model.actuator_ctrlrange[:, 1]
             average_control = 0.5 * (hi - lo) / 2.0
@@ -203,8 +233,11 @@ class ThesisHopperEnv(_ThesisModel, HopperEnv):
 
 class ThesisWalker2dEnv(_ThesisModel, Walker2dEnv):
     """Walker2d-v5 at the thesis' 0.01 s step (5 x 0.002 s), :data:`WALKER_CONTACTS` with
-    :data:`WALKER_GROUND_PENALTY`, noisy motors; parameters of :class:`_ThesisModel` (module docstring)."""
+    :data:`WALKER_GROUND_PENALTY`, noisy motors at :data:`WALKER_GAIT_AVERAGE_CONTROL`, guiding distributions
+    :data:`WALKER_GUIDING`; parameters of :class:`_ThesisModel` (module docstring)."""
 
     thesis_frame_skip = 5
     thesis_contacts = WALKER_CONTACTS
     ground_penalty = WALKER_GROUND_PENALTY
+    gait_average_control = WALKER_GAIT_AVERAGE_CONTROL
+    guiding_defaults = WALKER_GUIDING

@@ -15,6 +15,7 @@ from sb3_gps.trajopt.teacher import (
     TeacherTimings,
     guiding_penalty,
 )
+from sb3_gps.trajopt.tracking import GuidingDefaults, GuidingPreference, PlanarTrackingFeedback, declared_guiding
 
 __all__ = [
     "ILQG",
@@ -22,6 +23,8 @@ __all__ = [
     "BackwardPassResult",
     "BoxQPResult",
     "CovariancePassResult",
+    "GuidingDefaults",
+    "GuidingPreference",
     "ILQGIteration",
     "ILQGResult",
     "ILQGSettings",
@@ -30,6 +33,7 @@ __all__ = [
     "LinearGaussianController",
     "MPCPolicy",
     "MPCResult",
+    "PlanarTrackingFeedback",
     "PolicyKLPenalty",
     "ReplanningTeacher",
     "TeacherLabel",
@@ -38,6 +42,7 @@ __all__ = [
     "TrajectoryMarginals",
     "backward_pass",
     "box_qp",
+    "declared_guiding",
     "covariance_pass",
     "gaussian_kl",
     "guiding_penalty",
