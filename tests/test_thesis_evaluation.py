@@ -209,6 +209,7 @@ def test_a_saved_tiny_isgps_run_reevaluates_exactly_from_its_recorded_start(tmp_
     assert result["conditions"] == [{"qpos": start["qpos"], "qvel": start["qvel"]}]
     model = load_run_model(run_dir)
     assert type(model) is ISGPS
+    assert not model.initialized  # a thesis run's model.zip is the policy only (save(training_state=False))
 
     recorded = result["extra"]["training_start"]["episodes"]
     seeds = [e["seed"] for e in recorded]

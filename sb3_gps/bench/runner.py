@@ -355,9 +355,9 @@ def execute_run(spec: RunSpec, callbacks: Sequence[BaseCallback] = ()) -> dict[s
     """Run one benchmark run to its budget, evaluate it and write its result (or return the existing one).
 
     Writes under :attr:`RunSpec.run_dir`: ``tb/`` (TensorBoard: the evaluation curves, see
-    :mod:`sb3_gps.bench.callbacks`, and the algorithm's own logs), ``model.zip`` (the kept policy: with the thesis' measure
-    the policy and settings only, ``save(training_state=False)``; and ``vecnormalize.pkl`` for normalized SB3
-    baselines), in suites with the thesis' measure
+    :mod:`sb3_gps.bench.callbacks`, and the algorithm's own logs), ``model.zip`` (the kept policy: with the
+    thesis' measure the policy and settings only, ``save(training_state=False)``; and ``vecnormalize.pkl`` for
+    normalized SB3 baselines), in suites with the thesis' measure
     :data:`EPISODE_FILE`, and, last and atomically, ``result.json``: the model's constructor settings under
     ``hyperparameters`` (:func:`~sb3_gps.bench.hyperparameters.constructor_settings`), the training start
     (``training_start``: ``qpos``, ``qvel``, :func:`training_start`), a GPS run's ``conditions`` (``qpos``,

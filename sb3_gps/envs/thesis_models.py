@@ -115,14 +115,16 @@ noise 2.2-3.9 times the thesis' on these gaits."""
 
 WALKER_GUIDING = GuidingDefaults(
     feedback=PlanarTrackingFeedback(
-        forward=3.0, root=3.0, joints=1.0, forward_velocity=1.0, root_velocity=0.3, joint_velocity=0.1, control=3.0
+        forward=0.0, root=3.0, joints=1.0, forward_velocity=1.0, root_velocity=0.3, joint_velocity=0.1, control=3.0
     ),
     action_std=0.02,
 )
 """The walkers' guiding distributions: TVLQR tracking gains in place of the soft-optimal ones, at a median
-action std of 0.02 of half the range. Under the thesis' motor noise, 90 % of 80 such samples of the default
-plan stay healthy for 500 steps; with the soft-optimal gains at the GPS classes' usual 0.1, none do
-(``benchmarks/results/planning/README.md``, "Guiding distributions at the thesis' motor noise")."""
+action std of 0.02 of half the range. Under the thesis' motor noise, 86 % of 80 such samples of the default
+plan stay healthy for 500 steps; with the soft-optimal gains, 6 % (0 at the GPS classes' usual 0.1). The law
+leaves the forward position free: a policy sees neither it nor the time, so it could not copy a pull back to
+where the nominal is at time t (with that term, 91 %, but ISGPS learned no gait;
+``benchmarks/results/planning/README.md``, "Guiding distributions at the thesis' motor noise")."""
 
 
 class MotorNoise:
