@@ -5,8 +5,9 @@ flat in most of the state inside the health ranges (only velocity, height and pi
 LQR has no reason to correct a leg's phase or a joint's drift until it shows in those terms, and on the
 thesis walker a sample under motor noise drifts off its gait within about 100 steps. A tracking cost
 penalizes every tangent coordinate's deviation from the nominal directly, the classic way to hold one.
-Weighting the forward position keeps a time-indexed law in step with its nominal: a sample that lags behind
-it meets its foot contacts late, which the law's time index cannot know.
+Weighting the forward position keeps a time-indexed law in step with its nominal (a sample that lags behind
+it meets its foot contacts late, which the law's time index cannot know), but a policy that sees neither that
+position nor the time cannot copy such a pull, so the default leaves it free.
 
 :class:`PlanarTrackingFeedback` weights a planar model's coordinate groups (``qpos = (x, z, pitch,
 joints...)`` and ``qvel`` alike, the hopper's and walker's layout). The gains are the free-set LQR of that
@@ -48,7 +49,7 @@ class PlanarTrackingFeedback:
     :raises ValueError: for a negative weight or a control weight that is not positive.
     """
 
-    forward: float = 3.0
+    forward: float = 0.0
     root: float = 3.0
     joints: float = 1.0
     forward_velocity: float = 1.0
