@@ -105,6 +105,24 @@ def test_guiding_samples_keep_their_unclipped_draws_and_every_sample_is_costed_a
     np.testing.assert_allclose(draws, q.trajectory_unclipped_actions(X, q.sample_noise(model.rng, (2,))), rtol=1e-12)
 
 
+def test_supervised_fits_use_the_applied_actions(demos):
+    # A guiding sample that falls off its nominal draws wild actions from its feedback law; fitted as drawn,
+    # they would set the pretrained policy's mean and std.
+    model = _model(demos)
+    model.learn(model.initial_steps)
+    lo, hi = model._dyn().control_bounds
+    s = model.sample_sets[0]
+    obs = s.obs[s.guiding].reshape(-1, s.obs.shape[-1])
+    wild = s.U[s.guiding].reshape(-1, s.U.shape[-1]).copy()
+    wild[::5] = np.where(wild[::5] > 0, 100.0, -100.0)
+    theta0 = model.policy.get_numpy()
+    fitted = model._max_likelihood(theta0, obs, wild)
+    np.testing.assert_array_equal(fitted, model._max_likelihood(theta0, obs, np.clip(wild, lo, hi)))
+    model.policy.set_from_numpy(fitted)
+    assert np.all(model.policy.action_std() < 0.5 * (hi - lo))
+    assert np.all(np.abs(model.policy.mean_numpy(obs)) < 2.0 * np.maximum(np.abs(lo), np.abs(hi)))
+
+
 def test_objective_gradient_equals_finite_differences(trained):
     model = trained
     active = model._active_sets(model.best_theta)

@@ -16,7 +16,7 @@ Algorithm 1, line by line:
 * 1-2: Guiding distributions from MPC + soft iLQG (or demonstrations) per condition; ``n_samples`` guiding
   samples (rollouts) each.
 * 3: Pretraining: ``theta* = argmax sum_i log pi_theta(tau_i)`` over the guiding samples (L-BFGS on the
-  mean and log-std).
+  mean and log-std), on their applied actions (see the departures).
 * 4: ``S`` = guiding samples plus ``policy_rollouts`` samples of ``pi_theta*``.
 * 6: ``S_k`` = the guiding samples plus the ``max_active_samples`` others with the highest importance weights
   under ``pi_theta*``.
@@ -53,6 +53,11 @@ Departures, each for a stated reason:
   guiding samples' log weights came out hundreds to tens of thousands of nats too high, and ISGPS stalled at
   its pretrained policy. Models saved before then resume with the clipped actions they stored.) Every
   sample is costed on its applied, clipped actions.
+* The supervised fits (line 3's pretraining, line 7's best-sample start) fit the *applied* actions: every
+  draw beyond a bound gives the trajectory the bound. A guiding sample that falls off its nominal draws
+  wild actions from its feedback law (up to 171 on the thesis walker, whose control range is ``[-1, 1]``),
+  and fitted unclipped they set the pretrained policy: its action std came out at 0.75-2.5 there, and its
+  deterministic mean fell after 25 steps (with the applied actions: 0.24-0.27, and 173-201 steps; 2026-12-25).
 * The stored sample set is capped (``max_stored_samples`` per condition, lowest weights under
   ``pi_theta*`` dropped first, guiding samples never), and a sampling distribution with no samples left is
   forgotten, so memory stays flat over a long run; the thesis does not say how large its set grew.
@@ -467,9 +472,12 @@ class ISGPS(GuidedPolicySearch):
         return np.asarray(res.x), float(res.fun)
 
     def _max_likelihood(self, theta0: Array, obs: Array, U: Array) -> Array:
-        """Parameters maximizing ``sum log pi_theta(u | o)`` over pairs (L-BFGS from ``theta0``)."""
+        """Parameters maximizing ``sum log pi_theta(u | o)`` over pairs (L-BFGS from ``theta0``), with the
+        actions ``U`` as the simulator applies them (clipped to the control range; module docstring)."""
         o = th.as_tensor(obs, dtype=self.policy.dtype)
-        a = th.as_tensor(U, dtype=self.policy.dtype)
+        # Every draw beyond a bound gives the same trajectory. Fitted unclipped, the wild draws of a guiding
+        # sample whose feedback law is far off its nominal (after a fall) would set the policy's mean and std.
+        a = th.as_tensor(self._applied(U), dtype=self.policy.dtype)
 
         def nll(p: GaussianMlpPolicy) -> th.Tensor:
             return -p.log_prob(o, a).mean()
