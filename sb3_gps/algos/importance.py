@@ -56,8 +56,8 @@ Departures, each for a stated reason:
 * The supervised fits (line 3's pretraining, line 7's best-sample start) fit the *applied* actions: every
   draw beyond a bound gives the trajectory the bound. A guiding sample that falls off its nominal draws
   wild actions from its feedback law (up to 171 on the thesis walker, whose control range is ``[-1, 1]``),
-  and fitted unclipped they set the pretrained policy: its action std came out at 0.75-2.5 there, and its
-  deterministic mean fell after 25 steps (with the applied actions: 0.24-0.27, and 173-201 steps; 2026-12-25).
+  and fitted unclipped they set the pretrained policy: its action std came out at 0.75-3.7 there, and its
+  deterministic mean fell after 23-24 steps (with the applied actions: 0.24-0.27, and 173-201 steps; 2026-12-25).
 * The stored sample set is capped (``max_stored_samples`` per condition, lowest weights under
   ``pi_theta*`` dropped first, guiding samples never), and a sampling distribution with no samples left is
   forgotten, so memory stays flat over a long run; the thesis does not say how large its set grew.
